@@ -1,0 +1,155 @@
+"""SITL world configuration from TOML: true vehicle parameters, spawn poses, wind, sensors.
+
+Example (every key optional)::
+
+    [plant]                       # applies to every vehicle
+    inertia_scale = 1.3           # true inertia = nominal * scale (the adaptive laws' uncertainty)
+    drag_scale = 0.8
+    mass_kg = 1.4
+    lin_drag_Nspm = 0.2
+
+    [[vehicle]]                   # per-vehicle overrides, in vehicle order
+    spawn = [0.0, 0.0, 0.0]       # m, ENU
+    yaw_deg = 0.0
+    inertia_kgm2 = [0.04, 0.04, 0.05]
+
+    [wind]
+    mean_mps = [0.5, 0.0, 0.0]
+    gust_amp_mps = [0.2, 0.0, 0.0]
+    gust_period_s = 8.0
+
+    [sensors]
+    noise = true
+
+Unknown keys and ill-typed values are refused with a message naming the key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from sitl.qball import QballParams, WindField
+from sitl.sensors import SensorSpec
+
+
+class ConfigError(ValueError):
+    """A bad world configuration; the message names the offending key."""
+
+
+@dataclass
+class VehicleSpawn:
+    p: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+
+
+@dataclass
+class WorldConfig:
+    params: list[QballParams] = field(default_factory=list)
+    spawns: list[VehicleSpawn] = field(default_factory=list)
+    wind: WindField = field(default_factory=WindField)
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+
+
+_PLANT_KEYS = {f.name for f in fields(QballParams)}
+
+
+def _vec(v: Any, n: int, key: str) -> tuple[float, ...]:
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise ConfigError(f"{key}: expected a list of {n} numbers")
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise ConfigError(f"{key}: {x!r} is not a finite number")
+        out.append(float(x))
+    return tuple(out)
+
+
+def _num(v: Any, key: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"{key}: {v!r} is not a finite number")
+    return float(v)
+
+
+def _plant_overrides(base: QballParams, table: dict, where: str) -> QballParams:
+    scale_i = scale_d = None
+    kw = {}
+    for k, v in table.items():
+        key = f"{where}.{k}"
+        if k == "inertia_scale":
+            scale_i = _num(v, key)
+        elif k == "drag_scale":
+            scale_d = _num(v, key)
+        elif k in ("inertia_kgm2", "rot_drag_1ps"):
+            kw[k] = _vec(v, 3, key)
+        elif k in _PLANT_KEYS:
+            kw[k] = _num(v, key)
+        elif k in ("spawn", "yaw_deg"):
+            continue
+        else:
+            raise ConfigError(f"{key}: unknown key")
+    p = replace(base, **kw)
+    if scale_i is not None or scale_d is not None:
+        p = p.off_nominal(scale_i if scale_i is not None else 1.0, scale_d if scale_d is not None else 1.0)
+    try:
+        p.validate()
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    return p
+
+
+def world_from_dict(doc: dict, n_vehicles: int) -> WorldConfig:
+    unknown = set(doc) - {"plant", "vehicle", "wind", "sensors"}
+    if unknown:
+        raise ConfigError(f"unknown section(s): {', '.join(sorted(unknown))}")
+    base = _plant_overrides(QballParams(), doc.get("plant", {}), "plant")
+    per = doc.get("vehicle", [])
+    if not isinstance(per, list):
+        raise ConfigError("vehicle: expected an array of tables [[vehicle]]")
+    if len(per) > n_vehicles:
+        raise ConfigError(f"vehicle: {len(per)} entries for {n_vehicles} vehicles")
+    w = WorldConfig()
+    for i in range(n_vehicles):
+        t = per[i] if i < len(per) else {}
+        w.params.append(_plant_overrides(base, t, f"vehicle[{i}]"))
+        spawn = VehicleSpawn()
+        if "spawn" in t:
+            spawn.p = _vec(t["spawn"], 3, f"vehicle[{i}].spawn")
+        if "yaw_deg" in t:
+            spawn.yaw_rad = math.radians(_num(t["yaw_deg"], f"vehicle[{i}].yaw_deg"))
+        w.spawns.append(spawn)
+    wind = doc.get("wind", {})
+    for k in wind:
+        if k not in ("mean_mps", "gust_amp_mps", "gust_period_s"):
+            raise ConfigError(f"wind.{k}: unknown key")
+    w.wind = WindField(mean_mps=_vec(wind.get("mean_mps", (0, 0, 0)), 3, "wind.mean_mps"),
+                       gust_amp_mps=_vec(wind.get("gust_amp_mps", (0, 0, 0)), 3, "wind.gust_amp_mps"),
+                       gust_period_s=_num(wind.get("gust_period_s", 10.0), "wind.gust_period_s"))
+    if w.wind.gust_period_s <= 0:
+        raise ConfigError("wind.gust_period_s: must be positive")
+    sens = doc.get("sensors", {})
+    for k in sens:
+        if k != "noise":
+            raise ConfigError(f"sensors.{k}: unknown key")
+    if not isinstance(sens.get("noise", True), bool):
+        raise ConfigError("sensors.noise: expected true or false")
+    w.sensors = SensorSpec(noise=sens.get("noise", True))
+    return w
+
+
+def load_world(path: str | None, n_vehicles: int) -> WorldConfig:
+    if path is None:
+        return world_from_dict({}, n_vehicles)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"{path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return world_from_dict(doc, n_vehicles)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
