@@ -1,0 +1,368 @@
+"""Recursive least squares with forgetting and projection, and the thesis's parametric models.
+
+Three identifiers, all "LS with forgetting factor beta and parameter projection" of
+Ioannou & Sun [74] applied to a linear parametric model z = theta*' Phi built with stable
+filters so that no signal is differentiated:
+
+* ``RateInertiaLS``  - (3.22)-(3.23): z = s/(s+lambda) [phi-dot],
+  Phi = 2lKb / ((s+lambda)(s+b)) [u], theta* = 1/J (chapter 3, ALQT).
+* ``AttitudeLS3``    - (4.36)-(4.38): three parameters per axis,
+  theta* = [a1/b_i, a2/b_i, 1/b_i] (drag, gyroscopic, inertia; chapter 4).
+* ``AngleInertiaLS`` - (5.18)-(5.19): z = s^2/(s+lambda)^2 [phi],
+  Phi = sigma K b / ((s+lambda)^2 (s+b)) [u], theta* = 1/J (chapter 5, ALQC/AMC).
+
+Discretisation (the controller runs at the sensor rate, nominally 5 ms):
+
+* Filters driven by the applied command u use the *exact zero-order-hold* discretisation:
+  u really is held between samples, so the filtered signal is exact at the samples.
+* Filters driven by a measured signal (rate, angle, f_2) use the *exact first-order-hold*
+  (triangle-hold) discretisation: the signal is taken as piecewise linear between samples,
+  which is second-order accurate and has no half-sample lag (ZOH on a measurement would
+  bias z against Phi by half a sample).
+* The continuous LS ODE  theta-dot = P eps Phi,  P-dot = beta P - P Phi Phi' P / m^2  is
+  integrated *exactly* over each step with Phi and z held: in information form
+  d(P^-1)/dt = -beta P^-1 + Phi Phi'/m^2 is linear, which gives
+      P+ = (e^{-beta h} P^-1 + g Phi Phi')^-1   (Sherman-Morrison, no inversion),
+      theta+ = theta + g P+ Phi (z - theta'Phi),   g = (1 - e^{-beta h}) / (beta m^2).
+  Forward Euler would be unstable here (P0 = 1e5 gives P Phi^2 h >> 2); this update is
+  unconditionally stable, keeps P symmetric positive definite and never divides by ~0.
+
+Projection: the thesis prints (3.23)/(5.19) with "0 otherwise", which taken literally freezes
+theta-hat forever once it touches a bound. We use the standard projection of [74]: an update
+that stays inside [lower, upper] is accepted (also from the boundary inwards); one that would
+leave is clipped to the bound and P is frozen for that step (P-dot = 0 "otherwise", as printed).
+For the vector law only one component (the inertia parameter of Assumption 4.4.1) is bounded;
+its clipping is the P-metric projection onto the face theta_j = bound.
+
+Covariance bound (the thesis is silent): with forgetting and no excitation P grows as
+e^{beta t}. As in [74, LS with forgetting and bounded P] P-dot is set to zero whenever the
+forgetting step would push the largest diagonal entry of P above ``p_max`` (default P0).
+
+Everything per step is plain Python floats (no numpy); the filter matrices are computed once
+with scipy at construction (and again, cached, if the sample time changes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as la
+import scipy.signal as sig
+
+
+# ---------------------------------------------------------------------------------------------
+# filters
+# ---------------------------------------------------------------------------------------------
+
+class DiscreteFilter:
+    """SISO LTI filter num(s)/den(s), discretised exactly for a ZOH or FOH input.
+
+    ``hold='zoh'``: ``step(u, dt)`` advances with u held over the last interval (u = the
+    command applied during it). ``hold='foh'``: u is the *new* sample and the input is taken
+    linear between the previous and the new sample. Returns the output at the new instant.
+    """
+
+    def __init__(self, num, den, h: float, hold: str = "zoh"):
+        if hold not in ("zoh", "foh"):
+            raise ValueError("hold must be 'zoh' or 'foh'")
+        A, B, C, D = sig.tf2ss(np.atleast_1d(num).astype(float), np.atleast_1d(den).astype(float))
+        self.n = A.shape[0]
+        self._A, self._B = A, B
+        self.C = [float(c) for c in C.ravel()]
+        self.D = float(D.ravel()[0]) if D.size else 0.0
+        self.hold = hold
+        self._cache: dict[float, tuple] = {}
+        self.h = h
+        self._coeffs = self._disc(h)
+        self.x = [0.0] * self.n
+        self.u_last: float | None = None
+        self.y = 0.0
+
+    def _disc(self, h: float):
+        key = round(h, 9)
+        if key in self._cache:
+            return self._cache[key]
+        n, A, B = self.n, self._A, self._B
+        if self.hold == "zoh":
+            M = np.zeros((n + 1, n + 1))
+            M[:n, :n], M[:n, n:] = A, B
+            E = la.expm(M * h)
+            out = ([list(map(float, r)) for r in E[:n, :n]], [float(v) for v in E[:n, n]], None)
+        else:
+            M = np.zeros((n + 2, n + 2))
+            M[:n, :n], M[:n, n:n + 1] = A, B
+            M[n, n + 1] = 1.0 / h
+            E = la.expm(M * h)
+            g1, g2 = E[:n, n], E[:n, n + 1]
+            out = ([list(map(float, r)) for r in E[:n, :n]], [float(v) for v in g1 - g2],
+                   [float(v) for v in g2])
+        self._cache[key] = out
+        return out
+
+    def reset(self) -> None:
+        self.x = [0.0] * self.n
+        self.u_last = None
+        self.y = 0.0
+
+    def step(self, u: float, dt: float) -> float:
+        if dt <= 0.0:  # repeated frame: no time has passed
+            if self.hold == "foh":
+                self.u_last = u
+            return self.y
+        Ad, B0, B1 = self._coeffs if abs(dt - self.h) < 1e-12 else self._disc(dt)
+        x, n = self.x, self.n
+        if self.hold == "zoh":
+            xn = [sum(Ad[i][j] * x[j] for j in range(n)) + B0[i] * u for i in range(n)]
+            self.x = xn
+            self.y = sum(c * v for c, v in zip(self.C, xn))
+        else:
+            up = u if self.u_last is None else self.u_last
+            xn = [sum(Ad[i][j] * x[j] for j in range(n)) + B0[i] * up + B1[i] * u for i in range(n)]
+            self.x = xn
+            self.u_last = u
+            self.y = sum(c * v for c, v in zip(self.C, xn)) + self.D * u
+        return self.y
+
+
+def _poly(roots) -> list[float]:
+    return [float(c) for c in np.real(np.poly(roots))]
+
+
+# ---------------------------------------------------------------------------------------------
+# least squares cores
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LSParams:
+    """Design parameters of one LS identifier (units follow the parameter)."""
+
+    theta0: tuple[float, ...]          # initial estimate theta-hat(0)
+    P0: float                          # initial covariance, P(0) = P0 * I
+    beta: float                        # forgetting factor, 1/s
+    lower: float                       # projection bounds of the bounded component
+    upper: float
+    proj_index: int = 0                # which component is bounded (Assumptions 3.6.1/4.4.1)
+    alpha_n: float = 1.0               # normalisation m^2 = 1 + alpha_n Phi'Phi
+    lam_radps: float = 2.0             # pole lambda of the 1/(s+lambda) filters (thesis silent)
+    p_max: float | None = None         # covariance bound; None -> P0
+
+    def validate(self) -> None:
+        if not (self.lower < self.upper and self.P0 > 0 and self.beta >= 0 and self.lam_radps > 0
+                and self.alpha_n > 0):
+            raise ValueError(f"invalid LS parameters: {self}")
+        if not self.lower <= self.theta0[self.proj_index] <= self.upper:
+            raise ValueError("theta0 outside the projection bounds")
+
+
+# Section 3.8.2 / Remark 3.6.1: theta = 1/J in [10, 49], beta = 0.001, P0 = 1e5, theta0 = 10.
+CH3_LS = LSParams(theta0=(10.0,), P0=1e5, beta=0.001, lower=10.0, upper=49.0, alpha_n=0.1)
+# Section 4.7.1: beta = 0.001, P0 = 1e5 I3, theta0 = [-0.75, -0.5, 0.05]. Bounds on
+# theta_3 = 1/b_i = J/(2l) are not given (Assumption 4.4.1 only says they are known): we take
+# J in [0.01, 0.1] kg m^2, i.e. theta_3 in [0.025, 0.25] for roll/pitch.
+CH4_LS = LSParams(theta0=(-0.75, -0.5, 0.05), P0=1e5, beta=0.001, lower=0.025, upper=0.25,
+                  proj_index=2, alpha_n=1.0)
+# Section 5.8.3: beta = 0.1, P(0) = 1e5, theta(0) = 5, 5 <= theta <= 77; m^2 = 1 + Phi^2.
+CH5_LS = LSParams(theta0=(5.0,), P0=1e5, beta=0.1, lower=5.0, upper=77.0, alpha_n=1.0)
+
+
+class ScalarLS:
+    """theta-dot = Pr(P eps Phi), P-dot = beta P - P^2 Phi^2/m^2, integrated exactly per step."""
+
+    def __init__(self, params: LSParams):
+        params.validate()
+        self.p = params
+        self._pmax = params.P0 if params.p_max is None else params.p_max
+        self._eb_cache = (None, 1.0, 0.0)
+        self.reset()
+
+    def reset(self) -> None:
+        self.theta = float(self.p.theta0[0])
+        self.P = float(self.p.P0)
+        self.eps = 0.0
+        self.projected = False
+
+    def _forget(self, dt: float) -> tuple[float, float]:
+        h, eb, gam = self._eb_cache
+        if h != dt:
+            b = self.p.beta
+            eb = math.exp(-b * dt)
+            gam = (1.0 - eb) / b if b > 0 else dt
+            self._eb_cache = (dt, eb, gam)
+        return eb, gam
+
+    def update(self, z: float, phi: float, dt: float) -> float:
+        if not (dt > 0.0 and math.isfinite(z) and math.isfinite(phi)):
+            return self.theta
+        eb, gam = self._forget(dt)
+        m2 = 1.0 + self.p.alpha_n * phi * phi
+        g = gam / m2
+        P = self.P
+        c = g * phi * phi
+        Pn = P / (eb + c * P)
+        if Pn > self._pmax:            # bounded covariance: no forgetting this step
+            Pn = P / (1.0 + c * P)
+        self.eps = (z - self.theta * phi) / m2
+        th = self.theta + gam * Pn * phi * self.eps
+        lo, hi = self.p.lower, self.p.upper
+        if lo <= th <= hi:
+            self.theta, self.P, self.projected = th, Pn, False
+        else:                          # projection: clip, freeze P
+            self.theta, self.projected = (lo if th < lo else hi), True
+        return self.theta
+
+
+class VectorLS:
+    """The n-parameter version (4.38): P is n x n, one component bounded by projection."""
+
+    def __init__(self, params: LSParams):
+        params.validate()
+        self.p = params
+        self.n = len(params.theta0)
+        self._pmax = params.P0 if params.p_max is None else params.p_max
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n
+        self.theta = [float(v) for v in self.p.theta0]
+        self.P = [[float(self.p.P0) if i == j else 0.0 for j in range(n)] for i in range(n)]
+        self.eps = 0.0
+        self.projected = False
+
+    def update(self, z: float, phi, dt: float) -> list[float]:
+        if not (dt > 0.0 and math.isfinite(z) and all(math.isfinite(v) for v in phi)):
+            return self.theta
+        n, P, th = self.n, self.P, self.theta
+        b = self.p.beta
+        eb = math.exp(-b * dt)
+        gam = (1.0 - eb) / b if b > 0 else dt
+        m2 = 1.0 + self.p.alpha_n * sum(v * v for v in phi)
+        g = gam / m2
+        Pphi = [sum(P[i][j] * phi[j] for j in range(n)) for i in range(n)]
+        s = sum(p * f for p, f in zip(Pphi, phi))
+
+        def new_P(e):
+            # (e P^-1 + g phi phi')^-1 = (P - (g/e) Pphi Pphi'/(1 + (g/e) s)) / e
+            k = (g / e) / (1.0 + (g / e) * s)
+            return [[(P[i][j] - k * Pphi[i] * Pphi[j]) / e for j in range(n)] for i in range(n)]
+
+        Pn = new_P(eb)
+        if max(Pn[i][i] for i in range(n)) > self._pmax:
+            Pn = new_P(1.0)
+        self.eps = (z - sum(t * f for t, f in zip(th, phi))) / m2
+        k = gam * self.eps
+        cand = [th[i] + k * sum(Pn[i][j] * phi[j] for j in range(n)) for i in range(n)]
+        j = self.p.proj_index
+        lo, hi = self.p.lower, self.p.upper
+        if lo <= cand[j] <= hi:
+            self.theta, self.P, self.projected = cand, Pn, False
+        else:
+            # P-metric projection onto the face theta_j = bound; P frozen
+            bnd = lo if cand[j] < lo else hi
+            d = (cand[j] - bnd) / P[j][j]
+            cand = [cand[i] - P[i][j] * d for i in range(n)]
+            cand[j] = bnd
+            self.theta, self.projected = cand, True
+        return self.theta
+
+
+# ---------------------------------------------------------------------------------------------
+# the thesis's identifiers
+# ---------------------------------------------------------------------------------------------
+
+class RateInertiaLS:
+    """(3.22)-(3.23): estimate theta = 1/J of one roll/pitch axis from its Euler rate.
+
+    z = s/(s+lambda)[phi-dot] (FOH), Phi = 2lKb/((s+lambda)(s+b))[u] (ZOH), scalar LS.
+    ``sigma_K`` is 2lK (thrust-to-torque times armature gain, N m per unit PWM).
+    """
+
+    def __init__(self, sigma_K: float, b: float, params: LSParams = CH3_LS, h: float = 0.005):
+        lam = params.lam_radps
+        self.fz = DiscreteFilter([1.0, 0.0], [1.0, lam], h, "foh")
+        self.fphi = DiscreteFilter([sigma_K * b], _poly([-lam, -b]), h, "zoh")
+        self.ls = ScalarLS(params)
+
+    @property
+    def theta(self) -> float:
+        return self.ls.theta
+
+    def reset(self) -> None:
+        self.fz.reset()
+        self.fphi.reset()
+        self.ls.reset()
+
+    def update(self, rate: float, u_applied: float, dt: float, adapt: bool = True) -> float:
+        """``rate`` measured now; ``u_applied`` the input held over the last dt."""
+        z = self.fz.step(rate, dt)
+        phi = self.fphi.step(u_applied, dt)
+        self.z, self.phi = z, phi
+        return self.ls.update(z, phi, dt) if adapt else self.ls.theta
+
+
+class AngleInertiaLS:
+    """(5.18)-(5.19): z = s^2/(s+lambda)^2 [phi] (FOH), Phi = sigma K b/((s+lambda)^2 (s+b))[u]."""
+
+    def __init__(self, sigma_K: float, b: float, params: LSParams = CH5_LS, h: float = 0.005):
+        lam = params.lam_radps
+        self.fz = DiscreteFilter([1.0, 0.0, 0.0], _poly([-lam, -lam]), h, "foh")
+        self.fphi = DiscreteFilter([sigma_K * b], _poly([-lam, -lam, -b]), h, "zoh")
+        self.ls = ScalarLS(params)
+
+    @property
+    def theta(self) -> float:
+        return self.ls.theta
+
+    def reset(self) -> None:
+        self.fz.reset()
+        self.fphi.reset()
+        self.ls.reset()
+
+    def update(self, angle: float, u_applied: float, dt: float, adapt: bool = True) -> float:
+        z = self.fz.step(angle, dt)
+        phi = self.fphi.step(u_applied, dt)
+        self.z, self.phi = z, phi
+        return self.ls.update(z, phi, dt) if adapt else self.ls.theta
+
+
+class AttitudeLS3:
+    """(4.36)-(4.38) for one attitude axis i: theta* = [a1_i/b_i, a2_i/b_i, 1/b_i].
+
+    From (4.34), with b_i = sigma_i/J_i, T_i = b_i^-1 w-dot - a1bar w - a2bar f2 (the printed
+    (4.35) has the opposite sign on every term, which contradicts (4.34) and (4.45); with the
+    printed signs the third parameter would be -1/b_i < 0, against Assumption 4.4.1). So
+
+        z   = 1/(s+lambda)[T_i] = K b/((s+lambda)(s+b))[u_i]     (ZOH on the applied u)
+        Phi = [-1/(s+lambda)[w_i], -1/(s+lambda)[f2_i], s/(s+lambda)[w_i]]   (FOH)
+
+    gives z = theta*' Phi with theta* exactly the [a1bar, a2bar, a3bar] that (4.45)-(4.46) use.
+    T in newtons; ``K`` the armature gain.
+    """
+
+    def __init__(self, K: float, b: float, params: LSParams = CH4_LS, h: float = 0.005):
+        lam = params.lam_radps
+        self.lam = lam
+        self.fz = DiscreteFilter([K * b], _poly([-lam, -b]), h, "zoh")
+        self.fw = DiscreteFilter([1.0], [1.0, lam], h, "foh")
+        self.ff2 = DiscreteFilter([1.0], [1.0, lam], h, "foh")
+        self.ls = VectorLS(params)
+        self.phi = (0.0, 0.0, 0.0)
+        self.z = 0.0
+
+    @property
+    def theta(self) -> list[float]:
+        return self.ls.theta
+
+    def reset(self) -> None:
+        for f in (self.fz, self.fw, self.ff2):
+            f.reset()
+        self.ls.reset()
+
+    def update(self, w: float, f2: float, u_applied: float, dt: float, adapt: bool = True):
+        z = self.fz.step(u_applied, dt)
+        xw = self.fw.step(w, dt)
+        xf = self.ff2.step(f2, dt)
+        self.phi = (-xw, -xf, w - self.lam * xw)
+        self.z = z
+        return self.ls.update(z, self.phi, dt) if adapt else self.ls.theta

@@ -1,0 +1,187 @@
+"""``onboard``: the per-vehicle controller process.
+
+    onboard --sysid 1 --daq udpout:127.0.0.1:4560          # against the sitl
+    onboard --sysid 1 --daq serial:/dev/ttyUSB0:921600     # against a real DAQ bridge
+
+It runs unchanged against the emulator or real hardware: only the DAQ link URL
+differs. The loop is driven by DAQ sensor frames and uses their time stamps only;
+the wall clock serves the link housekeeping (DAQ contact, heartbeats while the DAQ
+is silent), never control.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import selectors
+import signal
+import sys
+import time
+from typing import Optional
+
+from onboard.commander import Commander, CommanderParams
+from onboard.control import registry
+from onboard.endpoint import GroundEndpoint
+from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, StateEstimator
+from onboard.navigator import NavParams, Navigator
+from onboard.parameters import VehicleParameters
+from onboard.recorder import FlightRecorder
+from onboard.telemetry import TELEMETRY_FAST_CODEC, Home
+from onboard.vehicle import VehiclePipeline
+from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, actuator_message
+from protocol.links import LinkURLError, open_link
+from protocol.ports import PortPlan
+from pymavlink.dialects.v20 import common as mavlink
+from sitl.qball import QballParams
+
+log = logging.getLogger("onboard")
+
+DAQ_CONTACT_S = 0.5     # heartbeat on the DAQ link until frames flow (the DAQ learns our address)
+DAQ_STALE_S = 1.0       # no frame for this long (wall) -> DAQ unhealthy, wall-clock heartbeats
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="onboard", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sysid", type=int, required=True, help="MAVLink system id (vehicle index + 1)")
+    ap.add_argument("--daq", help="DAQ link URL (default udpout:127.0.0.1:4560+i)")
+    ap.add_argument("--controller", default="baseline", help="controller (see --list-controllers)")
+    ap.add_argument("--list-controllers", action="store_true")
+    ap.add_argument("--attitude-filter", choices=ATTITUDE_FILTERS, default="kalman")
+    ap.add_argument("--port-offset", type=int, default=0)
+    ap.add_argument("--no-gcs-links", action="store_true", help="no ground-station links (DAQ only)")
+    ap.add_argument("--log", help="write the high-rate flight log (.qlog) here")
+    ap.add_argument("--home", default="43.4723,-80.5449,330.0", help="home LAT,LON,ALT_AMSL")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="set a parameter at start (repeatable)")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    return ap
+
+
+class OnboardProcess:
+    """Wires the links to the pure pipeline; see module docstring."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.sysid = args.sysid
+        i = self.sysid - 1
+        ports = PortPlan(offset=args.port_offset)
+        lat, lon, alt = (float(x) for x in args.home.split(","))
+        self.home = Home(lat, lon, alt)
+        self.vparams = VehicleParameters(controller=args.controller, attitude_filter=args.attitude_filter)
+        for kv in args.param:
+            name, _, value = kv.partition("=")
+            self.vparams.set_initial(name.strip(), value.strip())
+        self.pipeline = self._build_pipeline()
+        self.daq = open_link(args.daq or ports.daq_url_onboard(i), source_system=self.sysid,
+                             source_component=1, fast=DAQ_FAST_CODEC)
+        self.assembler = SensorFrameAssembler()
+        links = [] if args.no_gcs_links else [
+            open_link(ports.api_url(i), self.sysid, 1, fast=TELEMETRY_FAST_CODEC),
+            open_link(ports.gcs_url(i), self.sysid, 1, fast=TELEMETRY_FAST_CODEC)]
+        self.endpoint = GroundEndpoint(self.sysid, links, self.pipeline, self.home,
+                                       takeoff_alt_rel=lambda: self.vparams.get("MIS_TAKEOFF_ALT"))
+        self.vparams.attach(self.endpoint, self)
+        self.recorder = FlightRecorder(args.log, {"sysid": self.sysid, "controller": args.controller,
+                                                  "attitude_filter": args.attitude_filter,
+                                                  "params": self.vparams.snapshot()}) if args.log else None
+        self._stop = False
+
+    def _build_pipeline(self) -> VehiclePipeline:
+        vp = self.vparams
+        nav = Navigator(vp.nav_params())
+        ctrl = registry.create(vp.controller, params=QballParams(), gains=vp.controller_gains())
+        est = StateEstimator(EstimatorParams(attitude_filter=vp.attitude_filter))
+        return VehiclePipeline(ctrl, est, nav, Commander(nav, CommanderParams()))
+
+    def replace_controller(self, name: str) -> None:
+        """Swap the controller (CTRL_TYPE parameter); refused while flying by the caller."""
+        self.pipeline.controller = registry.create(name, params=QballParams(),
+                                                   gains=self.vparams.controller_gains())
+
+    def stop(self, *_a) -> None:
+        self._stop = True
+
+    def run(self) -> int:
+        sel = selectors.DefaultSelector()
+        sel.register(self.daq.fileno(), selectors.EVENT_READ, None)
+        for link in self.endpoint.links:
+            sel.register(link.fileno(), selectors.EVENT_READ, link)
+        last_frame_wall: Optional[float] = None
+        last_contact = last_hb = 0.0
+        ms, ps = self.endpoint.mission_server, self.endpoint.param_server
+        while not self._stop:
+            for key, _ in sel.select(0.1):
+                if key.data is None:
+                    if self._on_daq():
+                        last_frame_wall = time.monotonic()
+                else:
+                    link = key.data
+                    for msg, addr in link.recv():
+                        self.endpoint.handle(link, msg, addr)
+            if ms is not None:
+                ms.poll()
+            if ps is not None:
+                ps.poll()
+            now = time.monotonic()
+            stale = last_frame_wall is None or now - last_frame_wall > DAQ_STALE_S
+            self.endpoint.daq_ok = not stale
+            if stale:
+                if now - last_contact > DAQ_CONTACT_S:
+                    self.daq.send(mavlink.MAVLink_heartbeat_message(
+                        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0,
+                        mavlink.MAV_STATE_BOOT, 3))
+                    last_contact = now
+                if now - last_hb > 1.0:
+                    self.endpoint.heartbeat_without_daq()
+                    last_hb = now
+        if self.recorder is not None:
+            self.recorder.close()
+        return 0
+
+    def _on_daq(self) -> bool:
+        got = False
+        for msg, _peer in self.daq.recv():
+            frame = self.assembler.add(msg)
+            if frame is None:
+                continue
+            before = self.pipeline.last
+            out = self.pipeline.on_frame(frame)
+            if out is None:
+                continue
+            self.daq.send(actuator_message(out))
+            got = True
+            if out is before:
+                continue  # a resent frame: answered again, nothing new happened
+            rec = self.pipeline.record
+            self.endpoint.daq_ok = True
+            self.endpoint.after_frame(rec)
+            if self.recorder is not None:
+                c = self.pipeline.commander
+                self.recorder.write(rec, c.armed, c.mode.custom_mode, c.nav.task, c.nav.current)
+        return got
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format=f"onboard[{args.sysid}]: %(levelname)s %(message)s", stream=sys.stderr)
+    if args.list_controllers:
+        print("\n".join(registry.names()))
+        return 0
+    if not 1 <= args.sysid <= 250:
+        log.error("--sysid must be in 1..250")
+        return 2
+    try:
+        proc = OnboardProcess(args)
+    except (LinkURLError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    signal.signal(signal.SIGTERM, proc.stop)
+    signal.signal(signal.SIGINT, proc.stop)
+    log.info("controller %s, attitude filter %s, DAQ %s", args.controller, args.attitude_filter,
+             args.daq or PortPlan(offset=args.port_offset).daq_url_onboard(args.sysid - 1))
+    return proc.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

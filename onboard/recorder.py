@@ -1,0 +1,78 @@
+"""The onboard high-rate flight log: one record per sensor frame (docs/logs.md).
+
+Columns: the frame's sensor inputs, the estimate, the reference, the controller's
+output u and its logged terms (feedback/feed-forward parts, theta-hat, bump weights,
+PPB ratios ... whatever the controller reports), the PWM sent, arming, flight mode,
+navigator task and events. Term columns are fixed by the controller in use: the
+header is written at the first frame from the keys the controller reports then.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+from onboard.vehicle import FrameRecord
+from protocol.flightlog import FlightLogWriter
+
+TASKS = ["idle", "takeoff", "mission_takeoff", "mission", "hold", "land", "rtl", "offboard"]
+EVENTS = ["reached", "current", "mission_done", "landed", "takeoff_done"]
+
+BASE_COLUMNS = (
+    [("t", "<f8"), ("time_usec", "<u8")]
+    + [(f"acc_{a}", "<f4") for a in "xyz"] + [(f"gyro_{a}", "<f4") for a in "xyz"]
+    + [(f"mag_{a}", "<f4") for a in "xyz"]
+    + [("sonar_m", "<f4"), ("sonar_valid", "u1")]
+    + [(f"mocap_{a}", "<f8") for a in "xyz"] + [(f"mocap_{a}", "<f4") for a in ("phi", "theta", "psi")]
+    + [("mocap_valid", "u1")]
+    + [(f"p_{a}", "<f8") for a in "xyz"] + [(f"v_{a}", "<f4") for a in "xyz"]
+    + [(a, "<f4") for a in ("phi", "theta", "psi", "dphi", "dtheta", "dpsi")]
+    + [(f"thrust_{a}", "<f4") for a in ("phi", "theta", "psi", "z")]
+    + [(f"ref_{a}", "<f8") for a in "xyz"] + [(f"ref_v{a}", "<f4") for a in "xyz"]
+    + [("ref_psi", "<f4")]
+    + [(f"{a}_d", "<f4") for a in ("phi", "theta", "psi")]
+    + [(f"u_{a}", "<f8") for a in ("phi", "theta", "psi", "z")]
+    + [(f"pwm{i}", "<f8") for i in range(1, 5)]
+    + [("saturated", "u1"), ("armed", "u1"), ("mode", "<u4"), ("task", "u1"),
+       ("nav_current", "<u2"), ("events", "u1")]
+)
+
+MAX_TERMS = 32
+
+
+class FlightRecorder:
+    def __init__(self, path: str, meta: dict):
+        self.path = path
+        self.meta = meta
+        self.writer: Optional[FlightLogWriter] = None
+        self.terms: list[str] = []
+
+    def _open(self, rec: FrameRecord) -> None:
+        keys = sorted(rec.cmd.terms)[:MAX_TERMS] if rec.cmd is not None else []
+        self.terms = keys
+        meta = dict(self.meta, tasks=TASKS, events=EVENTS, terms=keys)
+        self.writer = FlightLogWriter(self.path, BASE_COLUMNS + [(f"term_{k}", "<f8") for k in keys], meta)
+
+    def write(self, rec: FrameRecord, armed: bool, mode: int, task: str, nav_current: int) -> None:
+        if self.writer is None:
+            self._open(rec)
+        f, e, r = rec.frame, rec.est, rec.ref
+        u = rec.cmd.u if rec.cmd is not None else (0.0, 0.0, 0.0, 0.0)
+        ed = rec.cmd.euler_d if rec.cmd is not None else (0.0, 0.0, 0.0)
+        ev = 0
+        for kind, _ in rec.events:
+            if kind in EVENTS:
+                ev |= 1 << EVENTS.index(kind)
+        terms = rec.cmd.terms if rec.cmd is not None else {}
+        vals = [f.t, f.time_usec, *f.accel, *f.gyro, *f.mag, f.sonar_m, int(f.sonar_valid),
+                *f.mocap_p, *f.mocap_euler, int(f.mocap_valid),
+                *e.p, *e.v, *e.euler, *e.rates, *e.thrust_att, e.thrust_z,
+                *r.p, *r.v, r.psi, *ed, *u, *rec.pwm,
+                int(rec.saturated), int(armed), mode, TASKS.index(task) if task in TASKS else 255,
+                nav_current, ev]
+        vals += [float(terms.get(k, math.nan)) for k in self.terms]
+        self.writer.write(vals)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
