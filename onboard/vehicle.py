@@ -51,6 +51,7 @@ class VehiclePipeline:
         self.last: Optional[ActuatorFrame] = None
         self.record: Optional[FrameRecord] = None
         self._was_active = False
+        self._pending: list = []
         self.frames = 0
 
     @property
@@ -65,11 +66,14 @@ class VehiclePipeline:
                 return None
         est = self.estimator.update(frame, self.u_prev)
         self.commander.sensors_ok = frame.mocap_valid
-        events = self.nav.events
+        # navigator events reach the commander once (those of the previous frame's
+        # reference step one frame late) and the record, for telemetry, exactly once
+        events = self.nav.events            # from commands handled between frames
         self.nav.events = []
-        self.commander.on_frame(est, events)
-        events += self.nav.events  # anything the commander's actions produced
+        self.commander.on_frame(est, self._pending + events)
+        events += self.nav.events           # from the commander's own actions
         self.nav.events = []
+        self._pending = []
         active = self.commander.motors_active
         cmd = None
         ref = Reference(p=est.p, psi=est.euler[2])
@@ -77,7 +81,8 @@ class VehiclePipeline:
             if not self._was_active:
                 self.controller.reset()
             ref = self.nav.reference(est)
-            events += self.nav.events
+            self._pending = self.nav.events
+            events += self._pending
             self.nav.events = []
             cmd = self.controller.update(est, ref)
             pwm, sat = mix(cmd.u, self.limits)
