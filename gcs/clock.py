@@ -69,14 +69,14 @@ class ClockClient:
         while True:
             for msg, _ in self.link.recv():
                 sysid = msg.get_srcSystem()
-                if msg.id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                if msg.get_msgId() == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                     tr = self._truth.setdefault(sysid, Truth())
                     tr.p = frames.ned_to_enu((msg.x, msg.y, msg.z))
                     tr.v = frames.ned_to_enu((msg.vx, msg.vy, msg.vz))
-                elif msg.id == M.MAVLINK_MSG_ID_ATTITUDE:
+                elif msg.get_msgId() == M.MAVLINK_MSG_ID_ATTITUDE:
                     tr = self._truth.setdefault(sysid, Truth())
                     tr.euler = frames.euler_from_ned(msg.roll, msg.pitch, msg.yaw)
-                elif msg.id == M.MAVLINK_MSG_ID_TIMESYNC and msg.tc1 == 0:
+                elif msg.get_msgId() == M.MAVLINK_MSG_ID_TIMESYNC and msg.tc1 == 0:
                     tick = Tick(msg.ts1, {k: Truth(v.p, v.v, v.euler) for k, v in self._truth.items()})
                     self.last = tick
                     return tick

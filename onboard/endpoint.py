@@ -199,7 +199,7 @@ class GroundEndpoint:
         return ts in (0, self.sysid)
 
     def handle(self, link: Link, msg, addr) -> None:
-        mid = msg.id
+        mid = msg.get_msgId()
         peer = Peer(link, addr)
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             if msg.type == M.MAV_TYPE_GCS:
@@ -230,7 +230,7 @@ class GroundEndpoint:
         if getattr(msg, "target_component", 0) not in (0, self.compid):
             self.stats.ignored += 1
             return
-        if msg.id == M.MAVLINK_MSG_ID_COMMAND_INT:
+        if msg.get_msgId() == M.MAVLINK_MSG_ID_COMMAND_INT:
             # x/y are scaled integers (degE7 for global frames); our commands use none of them
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z]
         else:

@@ -21,7 +21,8 @@ from typing import Optional
 
 from onboard.commander import Commander, CommanderParams
 from onboard.control import registry
-from onboard.endpoint import GroundEndpoint
+from onboard.endpoint import GroundEndpoint, Peer
+from onboard.mission_items import nav_items
 from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, StateEstimator
 from onboard.navigator import NavParams, Navigator
 from onboard.parameters import VehicleParameters
@@ -30,6 +31,8 @@ from onboard.telemetry import TELEMETRY_FAST_CODEC, Home
 from onboard.vehicle import VehiclePipeline
 from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, actuator_message
 from protocol.links import LinkURLError, open_link
+from protocol.mission import MISSION, MissionServer
+from protocol.params import ParamServer
 from protocol.ports import PortPlan
 from pymavlink.dialects.v20 import common as mavlink
 from sitl.qball import QballParams
@@ -80,7 +83,13 @@ class OnboardProcess:
             open_link(ports.gcs_url(i), self.sysid, 1, fast=TELEMETRY_FAST_CODEC)]
         self.endpoint = GroundEndpoint(self.sysid, links, self.pipeline, self.home,
                                        takeoff_alt_rel=lambda: self.vparams.get("MIS_TAKEOFF_ALT"))
-        self.vparams.attach(self.endpoint, self)
+        self.vparams.attach(self)
+        send = lambda msg, peer: (self.endpoint.reply(peer, msg) if isinstance(peer, Peer)
+                                  else self.endpoint.broadcast(msg))
+        self.endpoint.mission_server = MissionServer(
+            send, self.sysid, home=(lat, lon, alt), on_changed=self._mission_changed,
+            on_set_current=self._mission_set_current)
+        self.endpoint.param_server = ParamServer(self.vparams.store, send, self.sysid)
         self.recorder = FlightRecorder(args.log, {"sysid": self.sysid, "controller": args.controller,
                                                   "attitude_filter": args.attitude_filter,
                                                   "params": self.vparams.snapshot()}) if args.log else None
@@ -92,6 +101,17 @@ class OnboardProcess:
         ctrl = registry.create(vp.controller, params=QballParams(), gains=vp.controller_gains())
         est = StateEstimator(EstimatorParams(attitude_filter=vp.attitude_filter))
         return VehiclePipeline(ctrl, est, nav, Commander(nav, CommanderParams()))
+
+    def _mission_changed(self, mission_type: int, items) -> None:
+        if mission_type == MISSION:
+            self.pipeline.nav.set_mission(nav_items(items, self.home))
+            log.info("mission of %d items accepted", len(items))
+
+    def _mission_set_current(self, seq: int) -> None:
+        self.pipeline.nav.set_current(seq)
+
+    def replace_estimator(self, attitude_filter: str) -> None:
+        self.pipeline.estimator = StateEstimator(EstimatorParams(attitude_filter=attitude_filter))
 
     def replace_controller(self, name: str) -> None:
         """Swap the controller (CTRL_TYPE parameter); refused while flying by the caller."""

@@ -235,6 +235,8 @@ class Navigator:
                     self.hold_p = start
                 elif item.command in (CMD_LAND, CMD_RTL):
                     at = item.position if item.command == CMD_LAND else self.home
+                    if at is not None and (math.isnan(at[0]) or math.isnan(at[1])):
+                        at = None
                     self.events.append(("reached", item.seq))
                     self.current += 1
                     self.events.append(("current", min(self.current, len(self.mission) - 1)))
@@ -244,6 +246,8 @@ class Navigator:
                     return
                 else:
                     target = item.position if item.position is not None else start
+                    if math.isnan(target[0]) or math.isnan(target[1]):  # "where it is"
+                        target = (start[0], start[1], target[2])
                     if item.command == CMD_TAKEOFF:
                         target = (start[0], start[1], target[2])
                     self._fly_to(t, start, target, vertical=item.command == CMD_TAKEOFF)

@@ -131,7 +131,7 @@ class SensorFrameAssembler:
         self.rejected = 0
 
     def add(self, msg) -> Optional[SensorFrame]:
-        mid = msg.id
+        mid = msg.get_msgId()
         if mid == mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR:
             self._sonar = (msg.time_boot_ms, msg.current_distance * 0.01,
                            msg.signal_quality != SONAR_QUALITY_INVALID

@@ -87,7 +87,7 @@ class FastCodec:
 
     def pack(self, codec: mavlink.MAVLink, msg) -> bytes:
         """Encode ``msg`` with ``codec``'s sequence and ids (does not advance seq)."""
-        lay = self.layouts.get(msg.id)
+        lay = self.layouts.get(msg.get_msgId())
         if lay is None or codec.signing.sign_outgoing:
             return msg.pack(codec)
         payload = lay.payload(msg)

@@ -140,7 +140,7 @@ class SitlHost:
 
     def _on_daq(self, v: SimVehicle) -> None:
         for msg, _peer in v.link.recv():
-            if msg.id == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
                 a = decode_actuator(msg)
                 if a is None:
                     v.rejected += 1
@@ -152,11 +152,11 @@ class SitlHost:
 
     def _on_clock(self) -> None:
         for msg, peer in self.clock.recv():
-            if msg.id == mavlink.MAVLINK_MSG_ID_TIMESYNC:
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_TIMESYNC:
                 if msg.tc1 != 0 and msg.ts1 == self.t_usec * 1000:
                     self._acks.add(peer)
                 self.clock_clients.add(peer)
-            elif (msg.id == mavlink.MAVLINK_MSG_ID_HEARTBEAT
+            elif (msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT
                   and msg.system_status == mavlink.MAV_STATE_POWEROFF):
                 self.clock_clients.discard(peer)
                 if peer in self.clock.peers:

@@ -50,3 +50,18 @@ def nan_equal(a, b):
     if isinstance(a, list):
         return all(nan_equal(x, y) for x, y in zip(a, b)) and len(a) == len(b)
     return (isinstance(a, float) and math.isnan(a) and math.isnan(b)) or a == b
+
+
+def test_fast_path_is_taken_for_messages_with_an_id_field():
+    """HIL_SENSOR and DISTANCE_SENSOR have a payload field called ``id``: dispatch must use the
+    message id, not that attribute (both must go through the fast packer)."""
+    from protocol import fastcodec
+    calls = []
+    orig = fastcodec._Layout.payload
+    fastcodec._Layout.payload = lambda self, m: calls.append(m.get_type()) or orig(self, m)
+    try:
+        for m in sample_messages():
+            DAQ_FAST_CODEC.pack(new_codec(1, 1), m)
+    finally:
+        fastcodec._Layout.payload = orig
+    assert calls.count("HIL_SENSOR") == 1 and calls.count("DISTANCE_SENSOR") == 1

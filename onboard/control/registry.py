@@ -14,6 +14,10 @@ from onboard.control.base import Controller
 Factory = Callable[..., Controller]
 CONTROLLERS: dict[str, tuple[int, Factory]] = {}
 
+# parameter-name prefix of each controller's gains (onboard/parameters.py)
+PREFIX = {"baseline": "BL", "alqt": "AQT", "ppb_indirect": "PBI", "ppb_direct": "PBD",
+          "benchmark2": "BM2", "benchmark3": "BM3", "alqc": "AQC", "amc": "AMC"}
+
 
 def register(name: str, ctrl_type: int, factory: Factory) -> None:
     if name in CONTROLLERS or any(t == ctrl_type for t, _ in CONTROLLERS.values()):
