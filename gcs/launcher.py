@@ -62,6 +62,7 @@ class SwarmSpec:
     onboard_daq_urls: Optional[list[str]] = None
     quiet: bool = True
     duration: Optional[float] = None
+    home: Optional[tuple[float, float, float]] = None   # onboard --home (lat, lon, alt AMSL)
 
 
 class Swarm:
@@ -109,6 +110,8 @@ class Swarm:
             cmd += ["--log", path]
         for p in s.onboard_params:
             cmd += ["--param", p]
+        if s.home is not None:
+            cmd += ["--home", ",".join(repr(float(x)) for x in s.home)]
         return cmd
 
     def _spawn(self, cmd: list[str], name: str) -> subprocess.Popen:

@@ -207,9 +207,9 @@ class GroundEndpoint:
             return
         if mid == M.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0 and self._for_us(msg):
-                now_ns = (self.pipeline.last.time_usec * 1000) if self.pipeline.last else 0
-                self.reply(peer, M.MAVLink_timesync_message(now_ns, msg.ts1,
-                                                            msg.get_srcSystem(), msg.get_srcComponent()))
+                # our time in ns; at least 1, since tc1 = 0 marks a request
+                now_ns = max(1, (self.pipeline.last.time_usec * 1000) if self.pipeline.last else 0)
+                self.reply(peer, M.MAVLink_timesync_message(now_ns, msg.ts1))
             return
         if not self._for_us(msg):
             self.stats.ignored += 1

@@ -1,0 +1,400 @@
+"""``gcs``: the ground station command line.
+
+    gcs demo                                   fly the default mission headless, summarise
+    gcs fly [MISSION] [--seed S] [--json]      the same with your mission / options
+    gcs swarm launch --vehicles N [--lockstep | --realtime] [--seed S]
+    gcs swarm stop | gcs swarm status
+    gcs mission upload FILE --vehicle I        (.plan or plain waypoint list)
+    gcs mission download --vehicle I | gcs mission clear --vehicle I | gcs mission start
+    gcs arm | disarm | takeoff [--alt M] | land | rtl | mode NAME   [--vehicle I]
+    gcs param list | get NAME | set NAME VALUE   [--vehicle I]
+    gcs status [--vehicle I]
+
+Vehicles are numbered from 0 (MAVLink system id = index + 1). One-shot commands talk
+to a running vehicle through its ground-station port 18570+i from an ephemeral port.
+Exit codes: 0 success, 1 the vehicle refused or the flight failed, 2 bad input,
+3 no answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import time
+from typing import Optional
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs import missions
+from gcs.launcher import Swarm, SwarmSpec, stop_recorded, state_path
+from gcs.session import VehicleSession
+from protocol import mission as mp
+from protocol import params as pp
+from protocol.client import CommandTimeout, result_name
+from protocol.modes import MODE_BY_NAME, FlightMode
+from protocol.ports import PortPlan
+
+M = mavlink
+log = logging.getLogger("gcs")
+
+
+class CliError(Exception):
+    def __init__(self, msg: str, code: int = 2):
+        super().__init__(msg)
+        self.code = code
+
+
+# --- helpers ----------------------------------------------------------------------------------
+
+def _connect(args) -> VehicleSession:
+    ports = PortPlan(offset=args.port_offset)
+    s = VehicleSession(args.vehicle, ports)
+    s.conn.heartbeat()
+    if s.conn.wait_heartbeat(timeout=args.timeout) is None:
+        s.close()
+        raise CliError(f"vehicle {args.vehicle} (system id {args.vehicle + 1}) does not answer on "
+                       f"udp 127.0.0.1:{ports.gcs_local(args.vehicle)}; is the swarm running?", 3)
+    s.drain()
+    return s
+
+
+def _command(args, cmd: int, *params: float, what: str) -> int:
+    s = _connect(args)
+    try:
+        r = s.conn.command_long(cmd, *params)
+    except CommandTimeout as exc:
+        raise CliError(str(exc), 3) from None
+    finally:
+        s.drain()
+        s.close()
+    texts = s.view.texts[-1:] if r != M.MAV_RESULT_ACCEPTED else []
+    print(f"vehicle {args.vehicle}: {what}: {result_name(r)}" + (f" ({texts[0]})" if texts else ""))
+    return 0 if r == M.MAV_RESULT_ACCEPTED else 1
+
+
+def _spec_from(args, vehicles: int) -> SwarmSpec:
+    return SwarmSpec(vehicles=vehicles, seed=args.seed, port_offset=args.port_offset,
+                     controller=args.controller, attitude_filter=args.attitude_filter,
+                     world=args.world, log_dir=getattr(args, "log_dir", None))
+
+
+# --- fly / demo ---------------------------------------------------------------------------------
+
+def _load_plan(path: Optional[str]) -> missions.Plan:
+    try:
+        return missions.load(path) if path else missions.load_default()
+    except missions.MissionFileError as exc:
+        raise CliError(str(exc)) from None
+
+
+def cmd_fly(args) -> int:
+    from gcs.fly import FlightError, fly
+    plan = _load_plan(args.mission)
+    if not plan.mission:
+        raise CliError(f"{plan.source}: no mission items")
+    spec = _spec_from(args, 1)
+    try:
+        out = fly(plan.mission, plan.home, spec)
+    except FlightError as exc:
+        raise CliError(f"flight failed: {exc}", 1) from None
+    out["mission"] = plan.source
+    if args.json:
+        print(json.dumps(out))
+    else:
+        ok = "landed" if out["landed"] else f"NOT landed ({out['error']})"
+        print(f"mission {plan.source}: {out['waypoints_reached']}/{out['waypoints_total']} waypoints "
+              f"reached, {ok}")
+        print(f"  tracking error: rms {out['rms_tracking_error_m']:.3f} m, "
+              f"max {out['max_tracking_error_m']:.3f} m (cross-track, ground truth)")
+        print(f"  closest approach per waypoint (m): {out['closest_approach_m']}")
+        print(f"  {out['sim_time_s']:.1f} s simulated in {out['wall_time_s']:.1f} s "
+              f"(x{out['real_time_factor']:.1f} real time), seed {out['seed']}")
+        print(f"  flight logs: {', '.join(out['flight_logs'])}")
+    return 0 if out["landed"] and out["waypoints_reached"] == out["waypoints_total"] else 1
+
+
+# --- swarm --------------------------------------------------------------------------------------
+
+def cmd_swarm_launch(args) -> int:
+    spec = _spec_from(args, args.vehicles)
+    spec.lockstep = args.lockstep
+    spec.speed = args.speed
+    spec.quiet = not args.verbose
+    if args.vehicles < 1:
+        raise CliError("--vehicles must be at least 1")
+    swarm = Swarm(spec)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+    swarm.start()
+    p = swarm.ports
+    print(f"swarm of {args.vehicles} on {'lockstep' if args.lockstep else 'real time'} sitl "
+          f"(seed {args.seed}); Ctrl-C or 'gcs swarm stop' ends it")
+    print(f"{'vehicle':>7} {'sysid':>5}  {'MAVSDK/API (udpin)':<20} {'QGC/GCS':<24} {'DAQ':<8}")
+    for i in range(args.vehicles):
+        print(f"{i:>7} {i + 1:>5}  udpin://0.0.0.0:{p.api_remote(i):<6}   "
+              f"udp 14550 / {p.host}:{p.gcs_local(i):<6}  {p.daq(i)}")
+    sys.stdout.flush()
+    try:
+        while not stop:
+            dead = swarm.dead()
+            if dead:
+                print(f"process(es) exited: {', '.join(dead)}; stopping the swarm", file=sys.stderr)
+                break
+            time.sleep(0.2)
+    finally:
+        swarm.stop()
+    print("swarm stopped")
+    return 0
+
+
+def cmd_swarm_stop(args) -> int:
+    pids = stop_recorded(args.port_offset)
+    if not pids:
+        print(f"no swarm recorded in {state_path(args.port_offset)}")
+        return 1
+    print(f"stopped {len(pids)} process(es)")
+    return 0
+
+
+def cmd_status(args) -> int:
+    ports = PortPlan(offset=args.port_offset)
+    if getattr(args, "vehicle_given", False):
+        indices = [args.vehicle]
+    else:
+        try:
+            with open(state_path(args.port_offset)) as f:
+                indices = list(range(json.load(f)["vehicles"]))
+        except (OSError, ValueError, KeyError):
+            indices = [args.vehicle]
+    rows = []
+    for i in indices:
+        s = VehicleSession(i, ports)
+        s.conn.heartbeat()
+        hb = s.conn.wait_heartbeat(timeout=args.timeout)
+        if hb is not None:
+            deadline = time.monotonic() + 0.5
+            while time.monotonic() < deadline:
+                s.drain()
+                time.sleep(0.02)
+        v = s.view
+        s.close()
+        if hb is None:
+            rows.append(f"{i:>3} {i + 1:>5}  no answer")
+            continue
+        mode = v.mode.label if v.mode else f"custom {v.custom_mode:#x}"
+        landed = {M.MAV_LANDED_STATE_ON_GROUND: "on ground", M.MAV_LANDED_STATE_IN_AIR: "in air",
+                  M.MAV_LANDED_STATE_TAKEOFF: "taking off", M.MAV_LANDED_STATE_LANDING: "landing"}.get(
+            v.landed_state, "?")
+        pos = "(" + ", ".join(f"{x:6.2f}" for x in v.p) + ")"
+        rows.append(f"{i:>3} {i + 1:>5}  {('armed' if v.armed else 'disarmed'):<9} {mode:<9} {landed:<11} "
+                    f"{pos}  mission {v.mission_current + 1 if v.mission_total else 0}/{v.mission_total}")
+    print(f"{'idx':>3} {'sysid':>5}  {'state':<9} {'mode':<9} {'landed':<11} {'position ENU (m)':<25} mission")
+    print("\n".join(rows))
+    return 0 if all("no answer" not in r for r in rows) else 3
+
+
+# --- mission ------------------------------------------------------------------------------------
+
+def cmd_mission_upload(args) -> int:
+    plan = _load_plan(args.file)
+    s = _connect(args)
+    try:
+        mp.upload(s.conn, plan.mission)
+        for mtype, items in ((mp.FENCE, plan.fence), (mp.RALLY, plan.rally)):
+            if items:
+                mp.upload(s.conn, items, mission_type=mtype)
+    except mp.MissionError as exc:
+        raise CliError(f"vehicle {args.vehicle} refused the mission: {exc}", 1) from None
+    finally:
+        s.close()
+    print(f"vehicle {args.vehicle}: uploaded {len(plan.mission)} mission items from {plan.source}")
+    return 0
+
+
+def cmd_mission_download(args) -> int:
+    s = _connect(args)
+    try:
+        items = mp.download(s.conn)
+    except mp.MissionError as exc:
+        raise CliError(str(exc), 1) from None
+    finally:
+        s.close()
+    if args.output:
+        missions.save_plan(args.output, items, missions.DEFAULT_HOME)
+        print(f"vehicle {args.vehicle}: {len(items)} items written to {args.output}")
+    else:
+        for it in items:
+            print(f"{it.seq:3} cmd {it.command:3} frame {it.frame} "
+                  f"p=({it.param1:g},{it.param2:g},{it.param3:g},{it.param4:g}) x={it.x} y={it.y} z={it.z:g}")
+    return 0
+
+
+def cmd_mission_clear(args) -> int:
+    s = _connect(args)
+    try:
+        mp.clear(s.conn)
+    except mp.MissionError as exc:
+        raise CliError(str(exc), 1) from None
+    finally:
+        s.close()
+    print(f"vehicle {args.vehicle}: mission cleared")
+    return 0
+
+
+# --- params -------------------------------------------------------------------------------------
+
+def cmd_param(args) -> int:
+    s = _connect(args)
+    try:
+        if args.action == "list":
+            for name, value in pp.list_all(s.conn).items():
+                print(f"{name:<16} {value}")
+        elif args.action == "get":
+            print(f"{args.name} = {pp.get(s.conn, args.name)}")
+        else:
+            try:
+                value = float(args.value)
+            except ValueError:
+                raise CliError(f"{args.value!r} is not a number") from None
+            print(f"{args.name} = {pp.set(s.conn, args.name, value)}")
+    except pp.ParamError as exc:
+        raise CliError(f"vehicle {args.vehicle}: {exc}", 1) from None
+    except TimeoutError as exc:
+        raise CliError(str(exc), 3) from None
+    finally:
+        s.close()
+    return 0
+
+
+# --- parser -------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="gcs", description="Qball-X4 ground station",
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    def common(p, vehicle=True):
+        p.add_argument("--port-offset", type=int, default=0, help="shift every port (default 0)")
+        p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the vehicle")
+        if vehicle:
+            p.add_argument("--vehicle", type=int, default=0, help="vehicle index (default 0)")
+        return p
+
+    def sim(p):
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--controller", default="baseline")
+        p.add_argument("--attitude-filter", default="kalman", choices=("kalman", "complementary"))
+        p.add_argument("--world", help="sitl world TOML (true parameters, wind, sensors)")
+        return p
+
+    for name, help_ in (("demo", "fly the default mission headless and summarise"),
+                        ("fly", "launch, upload, fly and land headless in lockstep")):
+        p = sim(common(sub.add_parser(name, help=help_), vehicle=False))
+        if name == "fly":
+            p.add_argument("mission", nargs="?", help=".plan or waypoint list (default: 2 m square)")
+            p.add_argument("--json", action="store_true", help="print one JSON object")
+        p.add_argument("--log-dir", help="where the flight logs go (default: a new temp dir)")
+        p.set_defaults(func=cmd_fly, mission=getattr(p, "mission", None))
+
+    sw = sub.add_parser("swarm", help="SITL swarm processes").add_subparsers(dest="swarm_cmd", required=True)
+    p = sim(common(sw.add_parser("launch", help="start sitl and onboard processes"), vehicle=False))
+    p.add_argument("--vehicles", type=int, default=1)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true", default=False)
+    mode.add_argument("--realtime", dest="lockstep", action="store_false")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time speed factor")
+    p.add_argument("--log-dir", help="write flight logs here")
+    p.set_defaults(func=cmd_swarm_launch)
+    common(sw.add_parser("stop", help="stop the recorded swarm"), vehicle=False).set_defaults(func=cmd_swarm_stop)
+    common(sw.add_parser("status", help="one row per vehicle"), vehicle=False).set_defaults(func=cmd_status)
+
+    mi = sub.add_parser("mission", help="mission protocol").add_subparsers(dest="mission_cmd", required=True)
+    p = common(mi.add_parser("upload", help="upload a .plan or waypoint list"))
+    p.add_argument("file")
+    p.set_defaults(func=cmd_mission_upload)
+    p = common(mi.add_parser("download", help="download the vehicle's mission"))
+    p.add_argument("-o", "--output", help="save as a .plan")
+    p.set_defaults(func=cmd_mission_download)
+    common(mi.add_parser("clear")).set_defaults(func=cmd_mission_clear)
+    common(mi.add_parser("start", help="start the mission (arm first)")).set_defaults(
+        func=lambda a: _command(a, M.MAV_CMD_MISSION_START, 0, 0, what="mission start"))
+
+    common(sub.add_parser("arm")).set_defaults(
+        func=lambda a: _command(a, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arm"))
+    p = common(sub.add_parser("disarm"))
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=lambda a: _command(a, M.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                           21196 if a.force else 0, what="disarm"))
+    p = common(sub.add_parser("takeoff"))
+    p.add_argument("--alt", type=float, help="altitude over home, m (default MIS_TAKEOFF_ALT)")
+    p.set_defaults(func=cmd_takeoff)
+    common(sub.add_parser("land")).set_defaults(func=lambda a: _command(a, M.MAV_CMD_NAV_LAND, what="land"))
+    common(sub.add_parser("rtl", help="return to launch")).set_defaults(
+        func=lambda a: _command(a, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, what="return"))
+    p = common(sub.add_parser("mode", help="set flight mode: " + ", ".join(m.label for m in FlightMode)))
+    p.add_argument("name")
+    p.set_defaults(func=cmd_mode)
+    p = common(sub.add_parser("param", help="parameter protocol"))
+    p.add_argument("action", choices=("list", "get", "set"))
+    p.add_argument("name", nargs="?")
+    p.add_argument("value", nargs="?")
+    p.set_defaults(func=cmd_param)
+    common(sub.add_parser("status", help="vehicle status")).set_defaults(func=cmd_status, vehicle_given=True)
+    return ap
+
+
+def cmd_takeoff(args) -> int:
+    if args.alt is not None and not (math.isfinite(args.alt) and 0.2 <= args.alt <= 50):
+        raise CliError(f"--alt {args.alt}: must be within [0.2, 50] m")
+    if args.alt is None:
+        return _command(args, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan,
+                        what="takeoff")
+    # param7 is AMSL: ask the vehicle for its home altitude first
+    s = _connect(args)
+    try:
+        home = s.conn.wait_for("HOME_POSITION", timeout=3.0)
+    finally:
+        s.close()
+    if home is None:
+        raise CliError("the vehicle did not report its home position", 3)
+    return _command(args, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                    home.altitude / 1000.0 + args.alt, what=f"takeoff to {args.alt:g} m")
+
+
+def cmd_mode(args) -> int:
+    m = MODE_BY_NAME.get(args.name.lower())
+    if m is None:
+        raise CliError(f"unknown mode {args.name!r}; choose one of {', '.join(x.label for x in FlightMode)}")
+    main, subm = m.value
+    return _command(args, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, subm,
+                    what=f"mode {m.label}")
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="gcs: %(levelname)s %(message)s", stream=sys.stderr)
+    if args.cmd == "param" and args.action in ("get", "set") and not args.name:
+        print("gcs param: NAME required", file=sys.stderr)
+        return 2
+    if args.cmd == "param" and args.action == "set" and args.value is None:
+        print("gcs param set: VALUE required", file=sys.stderr)
+        return 2
+    try:
+        return args.func(args)
+    except CliError as exc:
+        print(f"gcs: {exc}", file=sys.stderr)
+        return exc.code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
