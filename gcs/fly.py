@@ -64,8 +64,8 @@ class MissionRun:
         self.wps = waypoint_positions(self.items, self.home)
         self.closest = {seq: math.inf for seq, _ in self.wps}
         first_alt = self.wps[0][1][2] if self.wps else 1.0
-        # the planned path: straight up from home, then the waypoints in order
-        self.path = [(0.0, 0.0, first_alt)] + [p for _, p in self.wps]
+        # the planned path: straight up from home (the origin), then the waypoints in order
+        self.path = [(0.0, 0.0, 0.0), (0.0, 0.0, first_alt)] + [p for _, p in self.wps]
         self.last_seq = self.items[-1].seq if self.items else -1
 
     def _to(self, phase: str, t: float) -> None:
@@ -175,11 +175,14 @@ def fly(items: list[MissionItem], home: Home, spec: SwarmSpec, tick_timeout_s: f
     session = VehicleSession(0, ports)
     run = MissionRun(session, items, home)
     tick = None
+    t_first = None
     try:
         clock.attach()
         while not run.done:
             try:
                 tick = clock.wait_tick(timeout=tick_timeout_s)
+                if t_first is None:
+                    t_first = time.monotonic()
             except TimeoutError as exc:
                 dead = swarm.dead()
                 raise FlightError(f"{exc}; exited: {', '.join(dead) or 'none'}") from None
@@ -187,12 +190,16 @@ def fly(items: list[MissionItem], home: Home, spec: SwarmSpec, tick_timeout_s: f
             run.on_tick(tick)
             clock.ack(tick)
     finally:
-        wall = time.monotonic() - t0
+        t_end = time.monotonic()
+        wall = t_end - t0
         clock.detach()
         swarm.stop()
         clock.close()
         session.close()
     out = summary(run, tick, wall)
+    loop = t_end - t_first if t_first is not None else 0.0
+    out["startup_wall_s"] = (t_first - t0) if t_first is not None else wall
+    out["loop_real_time_factor"] = out["sim_time_s"] / loop if loop > 0 else 0.0
     out["seed"] = spec.seed
     out["controller"] = spec.controller
     out["attitude_filter"] = spec.attitude_filter

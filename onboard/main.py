@@ -29,7 +29,7 @@ from onboard.parameters import VehicleParameters
 from onboard.recorder import FlightRecorder
 from onboard.telemetry import TELEMETRY_FAST_CODEC, Home
 from onboard.vehicle import VehiclePipeline
-from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, actuator_message
+from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, encode_actuator
 from protocol.links import LinkURLError, open_link
 from protocol.mission import MISSION, MissionServer
 from protocol.params import ParamServer
@@ -168,7 +168,7 @@ class OnboardProcess:
             out = self.pipeline.on_frame(frame)
             if out is None:
                 continue
-            self.daq.send(actuator_message(out))
+            self.daq.send_bytes(encode_actuator(self.daq.codec, out))
             got = True
             if out is before:
                 continue  # a resent frame: answered again, nothing new happened

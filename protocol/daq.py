@@ -99,6 +99,40 @@ def sensor_messages(f: SensorFrame) -> list:
     return out
 
 
+_NAN_COV21 = [math.nan] + [0.0] * 20
+_ZERO_Q = [0.0, 0.0, 0.0, 0.0]
+_PAD12 = [0.0] * 12
+
+
+def encode_sensor_frame(codec, f: SensorFrame) -> bytes:
+    """The bytes of ``sensor_messages(f)`` packed with ``codec`` -- the 200 Hz hot path,
+    without building message objects (byte-identical, tests/test_fastcodec.py)."""
+    fc = DAQ_FAST_CODEC
+    cm = max(0, min(65535, int(round(f.sonar_m * 100.0))))
+    out = fc.pack_fields(codec, mavlink.MAVLink_distance_sensor_message,
+                         f.time_usec // 1000, 15, 600, cm, mavlink.MAV_DISTANCE_SENSOR_ULTRASOUND, 0,
+                         mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0, 0.0, 0.0, _ZERO_Q,
+                         SONAR_QUALITY_VALID if f.sonar_valid else SONAR_QUALITY_INVALID)
+    if f.mocap_valid:
+        n, e, d = frames.enu_to_ned(f.mocap_p)
+        q = frames.quat_from_euler(*frames.euler_to_ned(*f.mocap_euler))
+        out += fc.pack_fields(codec, mavlink.MAVLink_att_pos_mocap_message,
+                              f.time_usec, q, n, e, d, _NAN_COV21)
+    a, g, m = f.accel, f.gyro, f.mag
+    alt = f.mocap_p[2]
+    out += fc.pack_fields(codec, mavlink.MAVLink_hil_sensor_message,
+                          f.time_usec, a[0], -a[1], -a[2], g[0], -g[1], -g[2], m[0], -m[1], -m[2],
+                          _pressure_hpa(alt), 0.0, alt, 20.0, HIL_SENSOR_FIELDS, 0)
+    return out
+
+
+def encode_actuator(codec, a: ActuatorFrame) -> bytes:
+    """The bytes of ``actuator_message(a)`` packed with ``codec`` (hot path)."""
+    return DAQ_FAST_CODEC.pack_fields(codec, mavlink.MAVLink_hil_actuator_controls_message,
+                                      a.time_usec, list(a.pwm) + _PAD12,
+                                      mavlink.MAV_MODE_FLAG_SAFETY_ARMED if a.armed else 0, 0)
+
+
 def actuator_message(a: ActuatorFrame):
     controls = list(a.pwm) + [0.0] * 12
     return mavlink.MAVLink_hil_actuator_controls_message(
@@ -114,7 +148,8 @@ def decode_actuator(msg) -> Optional[ActuatorFrame]:
 
 
 def _finite(*xs: float) -> bool:
-    return all(math.isfinite(x) for x in xs)
+    """All finite (a sum that overflows counts as not finite: such values are absurd anyway)."""
+    return math.isfinite(sum(xs))
 
 
 class SensorFrameAssembler:

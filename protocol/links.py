@@ -74,7 +74,10 @@ class Link:
 
     # -- encoding ---------------------------------------------------------
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
-        buf = self.fast.pack(self.codec, msg) if self.fast is not None else msg.pack(self.codec)
+        """Encode with this link's ids and sequence (advancing it)."""
+        if self.fast is not None:
+            return self.fast.pack(self.codec, msg)
+        buf = msg.pack(self.codec)
         self.codec.seq = (self.codec.seq + 1) % 256
         return buf
 

@@ -37,7 +37,7 @@ from typing import Optional
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol import frames
-from protocol.daq import ActuatorFrame, decode_actuator, sensor_messages
+from protocol.daq import decode_actuator, encode_sensor_frame
 from protocol.flightlog import FlightLogWriter
 from protocol.links import Link
 from sitl.qball import N_STATES, QballPlant
@@ -75,6 +75,7 @@ class HostStats:
     max_lateness_s: float = 0.0
     resends: int = 0
     wall_s: float = 0.0
+    loop_wall_s: float = 0.0      # from the first answered frame on (excludes start-up)
 
 
 @dataclass
@@ -117,6 +118,7 @@ class SitlHost:
 
     def run(self) -> HostStats:
         t0 = time.monotonic()
+        self._t_loop = None
         try:
             self._startup()
             if self.lockstep:
@@ -124,7 +126,9 @@ class SitlHost:
             else:
                 self._run_realtime()
         finally:
-            self.stats.wall_s = time.monotonic() - t0
+            now = time.monotonic()
+            self.stats.wall_s = now - t0
+            self.stats.loop_wall_s = now - self._t_loop if self._t_loop is not None else 0.0
             if self.truth_log is not None:
                 self.truth_log.close()
         return self.stats
@@ -175,7 +179,7 @@ class SitlHost:
             st = self.plant.state(v.index)
             frame = v.sensors.sample(t, st, self.plant.acceleration(v.index),
                                      self.plant.params[v.index].gravity_mps2)
-            buf = b"".join(v.link.encode(m) for m in sensor_messages(frame))
+            buf = encode_sensor_frame(v.link.codec, frame)
             self._last_bytes[v.index] = buf
             v.link.send_bytes(buf)
         self.stats.frames += 1
@@ -267,6 +271,8 @@ class SitlHost:
         while not self._stop:
             self._emit()
             self._wait_answers()
+            if self._t_loop is None:
+                self._t_loop = time.monotonic()
             if self._stop:
                 break
             if self.clock is not None and self.clock_clients and self.k % self.tick_every == 0:
@@ -281,7 +287,7 @@ class SitlHost:
     def _run_realtime(self) -> None:
         period = DT_USEC * 1e-6 / self.speed
         end_k = None if self.duration_s is None else int(round(self.duration_s * 1e6 / DT_USEC))
-        t0 = time.monotonic()
+        t0 = self._t_loop = time.monotonic()
         while not self._stop:
             deadline = t0 + self.k * period
             lateness = time.monotonic() - deadline

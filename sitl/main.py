@@ -106,9 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     except LockstepTimeout as exc:
         log.error("%s", exc)
         return 3
-    log.info("stopped at t=%.3f s after %d frames in %.2f s wall (x%.1f real time)%s",
+    log.info("stopped at t=%.3f s after %d frames in %.2f s wall (x%.1f real time after start-up)%s",
              host.t_usec * 1e-6, st.frames, st.wall_s,
-             (host.t_usec * 1e-6) / st.wall_s if st.wall_s > 0 else 0.0,
+             (host.t_usec * 1e-6) / st.loop_wall_s if st.loop_wall_s > 0 else 0.0,
              f", {st.late_frames} late frames" if not args.lockstep else "")
     return 0
 
