@@ -97,6 +97,7 @@ def cmd_fly(args) -> int:
     if not plan.mission:
         raise CliError(f"{plan.source}: no mission items")
     spec = _spec_from(args, 1)
+    spec.serial_daq = getattr(args, "serial", False)
     try:
         out = fly(plan.mission, plan.home, spec)
     except FlightError as exc:
@@ -300,8 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "fly":
             p.add_argument("mission", nargs="?", help=".plan or waypoint list (default: 2 m square)")
             p.add_argument("--json", action="store_true", help="print one JSON object")
+            p.add_argument("--serial", action="store_true",
+                           help="carry the DAQ link over a pseudo-terminal serial line")
         p.add_argument("--log-dir", help="where the flight logs go (default: a new temp dir)")
-        p.set_defaults(func=cmd_fly, mission=getattr(p, "mission", None))
+        p.set_defaults(func=cmd_fly)
+        if name == "demo":
+            p.set_defaults(mission=None, json=False, serial=False)
 
     sw = sub.add_parser("swarm", help="SITL swarm processes").add_subparsers(dest="swarm_cmd", required=True)
     p = sim(common(sw.add_parser("launch", help="start sitl and onboard processes"), vehicle=False))

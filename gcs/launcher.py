@@ -63,6 +63,7 @@ class SwarmSpec:
     quiet: bool = True
     duration: Optional[float] = None
     home: Optional[tuple[float, float, float]] = None   # onboard --home (lat, lon, alt AMSL)
+    serial_daq: bool = False     # DAQ links over pseudo-terminal serial lines (protocol/ptybridge.py)
 
 
 class Swarm:
@@ -73,6 +74,7 @@ class Swarm:
         self.ports = PortPlan(offset=spec.port_offset)
         self.sitl: Optional[subprocess.Popen] = None
         self.onboard: list[subprocess.Popen] = []
+        self.bridges: list[subprocess.Popen] = []
         self.flight_logs: list[str] = []
         self.truth_log: Optional[str] = None
         self._stderr_files: list = []
@@ -129,12 +131,25 @@ class Swarm:
         if self.spec.log_dir:
             os.makedirs(self.spec.log_dir, exist_ok=True)
         self.sitl = self._spawn(self.sitl_cmd(), "sitl")
+        if self.spec.serial_daq:
+            self.spec.onboard_daq_urls = [f"serial:{self._start_bridge(i)}" for i in range(self.spec.vehicles)]
         for i in range(self.spec.vehicles):
             self.onboard.append(self._spawn(self.onboard_cmd(i), f"onboard{i + 1}"))
         self._write_state()
 
+    def _start_bridge(self, i: int) -> str:
+        p = subprocess.Popen([sys.executable, "-m", "protocol.ptybridge", "--udp",
+                              f"{self.ports.host}:{self.ports.daq(i)}"],
+                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                             preexec_fn=_die_with_parent, close_fds=True)
+        self.bridges.append(p)
+        line = p.stdout.readline().decode().strip()
+        if not line.startswith("/dev/"):
+            raise RuntimeError(f"pty bridge for vehicle {i} did not start ({line!r})")
+        return line
+
     def processes(self) -> list[subprocess.Popen]:
-        return ([self.sitl] if self.sitl else []) + self.onboard
+        return ([self.sitl] if self.sitl else []) + self.onboard + self.bridges
 
     def dead(self) -> list[str]:
         """Names of processes that have exited."""
@@ -147,7 +162,7 @@ class Swarm:
 
     def stop(self, timeout: float = 5.0) -> None:
         """SIGTERM everyone (vehicles first, then the sitl), SIGKILL stragglers."""
-        procs = self.onboard + ([self.sitl] if self.sitl else [])
+        procs = self.onboard + ([self.sitl] if self.sitl else []) + self.bridges
         for p in procs:
             if p.poll() is None:
                 try:
@@ -171,7 +186,8 @@ class Swarm:
 
     def _write_state(self) -> None:
         st = {"launcher": os.getpid(), "sitl": self.sitl.pid if self.sitl else None,
-              "onboard": [p.pid for p in self.onboard], "vehicles": self.spec.vehicles,
+              "onboard": [p.pid for p in self.onboard] + [p.pid for p in self.bridges],
+              "vehicles": self.spec.vehicles,
               "port_offset": self.spec.port_offset, "lockstep": self.spec.lockstep,
               "started": time.time()}
         with open(state_path(self.spec.port_offset), "w") as f:
