@@ -283,13 +283,23 @@ def _cmd(cmd: int) -> str:
 class _Builder:
     """Turns local ENU waypoints into items about ``home``."""
 
-    def __init__(self, source: str, home: Home, local: bool) -> None:
-        self.source, self.home, self.local = source, home, local
+    def __init__(self, source: str, home: Home, local: bool, limits: Limits) -> None:
+        self.source, self.home, self.local, self.limits = source, home, local, limits
         self.items: list[MissionItem] = []
         self.labels: list[str] = []
         self.last_xy: Optional[tuple[float, float]] = None
+        self.where = source
 
     def _at(self, command: int, params: Sequence[float], x: float, y: float, z: float, label: str) -> None:
+        # range checks in the file's own terms (x east, y north) before converting to lat/lon
+        d = math.hypot(x, y)
+        if d > self.limits.max_distance_m:
+            name = "x" if abs(x) >= abs(y) else "y"
+            raise MissionFileError(f"{self.where}: field {name}: ({x:g}, {y:g}) is {d:.0f} m from home, "
+                                   f"more than {self.limits.max_distance_m:g} m")
+        if abs(z) > self.limits.max_altitude_m:
+            raise MissionFileError(f"{self.where}: field z: {z:g} m is more than "
+                                   f"{self.limits.max_altitude_m:g} m from home")
         seq = len(self.items)
         if self.local:
             item = MissionItem(seq, M.MAV_FRAME_LOCAL_ENU, command, int(seq == 0), 1, *_pad4(params),
@@ -330,7 +340,7 @@ def parse_waypoints(text: str, source: str = "<waypoints>", home: Optional[Seque
                     local: bool = False, limits: Limits = Limits()) -> Plan:
     """Plain waypoint list (text format or JSON list, see the module docstring) -> Plan."""
     h: Home = tuple(float(v) for v in home) if home is not None else DEFAULT_HOME  # type: ignore[assignment]
-    b = _Builder(source, h, local)
+    b = _Builder(source, h, local, limits)
     stripped = text.lstrip()
     if stripped.startswith("["):
         try:
@@ -345,12 +355,14 @@ def parse_waypoints(text: str, source: str = "<waypoints>", home: Optional[Seque
                 raise MissionFileError(f"{where}: must be [x, y, z] or [x, y, z, hold_s], got {wp!r}")
             v = [_number(c, where, n) for c, n in zip(wp, ("x", "y", "z", "hold_s"))]
             _finite_fields(v, ("x", "y", "z", "hold_s"), where)
+            b.where = where
             b.waypoint(v[0], v[1], v[2], v[3] if len(v) == 4 else 0.0, f"waypoint {i}")
     else:
         for lineno, line in enumerate(text.splitlines(), 1):
             words = line.split("#", 1)[0].split()
             if words:
-                _text_line(b, words, f"{source}: line {lineno}", f"line {lineno}")
+                b.where = f"{source}: line {lineno}"
+                _text_line(b, words, b.where, f"line {lineno}")
     _check(b.items, h, source, b.labels, limits)
     return Plan(b.items, [], [], h, source)
 
@@ -402,6 +414,11 @@ def _text_line(b: _Builder, words: list[str], where: str, label: str) -> None:
         (v,) = _floats(args, ("speed",), where)
         b._plain(M.MAV_CMD_DO_CHANGE_SPEED, [1.0, v, -1.0, 0.0], label)
     else:
+        try:
+            float(words[0])
+        except ValueError:
+            raise MissionFileError(f"{where}: unknown keyword {words[0]!r} (expected X Y Z [HOLD_S], takeoff, "
+                                   "land, rtl, delay or speed)") from None
         if not 3 <= len(words) <= 4:
             raise MissionFileError(f"{where}: expected \"X Y Z [HOLD_S]\" or a keyword (takeoff, land, "
                                    f"rtl, delay, speed), got {' '.join(words)!r}")

@@ -18,9 +18,10 @@ Two ways to use it:
   ``tx.error``. Pass ``now=`` (e.g. simulation time) for the retry clock; the blocking
   helpers additionally bound their wait by the wall clock so they can never hang.
 
-Filtering: only messages whose source system is the target are queued and shown to
-transactions; messages addressed (``target_system``/``target_component`` fields) to
-somebody else are still queued but transactions ignore them (``addressed_to_me``).
+Filtering: only messages whose source system is the target are seen at all; those a
+transaction consumed (its COMMAND_ACK, the MISSION_REQUESTs of an upload...) are not
+queued for ``recv()``; messages addressed (``target_system``/``target_component``) to
+somebody else are queued but transactions ignore them (``addressed_to_me``).
 """
 
 from __future__ import annotations
@@ -83,18 +84,26 @@ class Transaction:
         self.result: Any = None
         self.error: Optional[BaseException] = None
         self.statustexts: list[str] = []  # STATUSTEXTs from the target during the exchange
+        self._text_id = 0
 
     # -- driven by the connection ---------------------------------------------
     def start(self, conn: "Connection") -> None:
         self.conn = conn
         self.begin(conn.now())
 
-    def feed(self, msg) -> None:
+    def feed(self, msg) -> bool:
+        """Give ``msg`` to the exchange; True if it consumed it (not queued for recv())."""
         if self.done:
-            return
+            return False
         if msg.get_type() == "STATUSTEXT":
-            self.statustexts.append(str(msg.text))
-        self.on_message(msg)
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+            tid = getattr(msg, "id", 0)
+            if tid and getattr(msg, "chunk_seq", 0) > 0 and self._text_id == tid and self.statustexts:
+                self.statustexts[-1] += text  # a MAVLink 2 continuation chunk
+            else:
+                self.statustexts.append(text)
+            self._text_id = tid
+        return bool(self.on_message(msg))
 
     def poll(self, now: float) -> None:
         if not self.done:
@@ -104,7 +113,8 @@ class Transaction:
     def begin(self, now: float) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def on_message(self, msg) -> None:  # pragma: no cover - abstract
+    def on_message(self, msg) -> Optional[bool]:  # pragma: no cover - abstract
+        """React to a message from the target; return True if it was this exchange's."""
         raise NotImplementedError
 
     def on_poll(self, now: float) -> None:  # pragma: no cover - abstract
@@ -174,16 +184,17 @@ class CommandTransaction(Transaction):
     def begin(self, now: float) -> None:
         self._send(now)
 
-    def on_message(self, msg) -> None:
+    def on_message(self, msg) -> bool:
         if msg.get_type() != "COMMAND_ACK" or msg.command != self.command:
-            return
+            return False
         if not self.conn.addressed_to_me(msg):
-            return
+            return False
         if msg.result == MAV_RESULT_IN_PROGRESS:
             self.progress = msg.progress
             self._in_progress_at = self.conn.now()
-            return
+            return True
         self.finish(int(msg.result))
+        return True
 
     def on_poll(self, now: float) -> None:
         kind = "COMMAND_INT" if self.use_int else "COMMAND_LONG"
@@ -264,13 +275,15 @@ class Connection:
             self.latest[mtype] = msg
             if mtype == "HEARTBEAT":
                 self.last_heartbeat = self.now()
-            self.queue.append(msg)
+            consumed = False
             for tx in list(self.transactions):
                 try:
-                    tx.feed(msg)
+                    consumed = tx.feed(msg) or consumed
                 except Exception as exc:  # a transaction bug must not kill the session
                     log.exception("transaction %r failed on %s", tx, mtype)
                     tx.fail(exc)
+            if not consumed:
+                self.queue.append(msg)
         self._poll_transactions()
         return n
 

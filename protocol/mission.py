@@ -30,7 +30,7 @@ import math
 import struct
 import time
 from dataclasses import dataclass, field, fields
-from typing import Callable, Iterable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -147,7 +147,7 @@ class MissionItem:
         return mavlink.MAVLink_mission_item_message(
             target_system, target_component, self.seq, self.frame, self.command, self.current,
             self.autocontinue, self.param1, self.param2, self.param3, self.param4,
-            _int_to_float(self.x, self.frame), _int_to_float(self.y, self.frame), self.z,
+            xy_to_float(self.x, self.frame), xy_to_float(self.y, self.frame), self.z,
             self.mission_type)
 
     @classmethod
@@ -155,8 +155,8 @@ class MissionItem:
         """From MISSION_ITEM_INT, or legacy MISSION_ITEM (float degrees / metres converted)."""
         legacy = msg.get_type() == "MISSION_ITEM"
         frame = int(msg.frame)
-        x = _float_to_int(msg.x, frame) if legacy else int(msg.x)
-        y = _float_to_int(msg.y, frame) if legacy else int(msg.y)
+        x = xy_to_int(msg.x, frame) if legacy else int(msg.x)
+        y = xy_to_int(msg.y, frame) if legacy else int(msg.y)
         return cls(seq=int(msg.seq), frame=frame, command=int(msg.command), current=int(msg.current),
                    autocontinue=int(msg.autocontinue), param1=float(msg.param1),
                    param2=float(msg.param2), param3=float(msg.param3), param4=float(msg.param4),
@@ -176,15 +176,19 @@ def _scale(frame: int) -> float:
     return 1.0  # MAV_FRAME_MISSION and others: param5/6 verbatim
 
 
-def _float_to_int(v: float, frame: int) -> int:
-    """Legacy float x/y -> MISSION_ITEM_INT integer; NaN/out of range -> INT32_MAX ("unset")."""
+def xy_to_int(v: float, frame: int) -> int:
+    """Float x/y (legacy MISSION_ITEM: degrees, metres, or raw param5/6) -> MISSION_ITEM_INT.
+
+    NaN or out of int32 range -> INT32_MAX ("unset").
+    """
     if not math.isfinite(v):
         return INT32_MAX
     s = round(v * _scale(frame))
     return int(s) if INT32_MIN <= s < INT32_MAX else INT32_MAX
 
 
-def _int_to_float(v: int, frame: int) -> float:
+def xy_to_float(v: int, frame: int) -> float:
+    """MISSION_ITEM_INT x/y -> legacy float (INT32_MAX -> NaN)."""
     return math.nan if v == INT32_MAX else v / _scale(frame)
 
 
@@ -257,9 +261,13 @@ class Problem:
     def result_name(self) -> str:
         return result_name(self.result)
 
-    def __str__(self) -> str:
+    @property
+    def text(self) -> str:
         where = f"item {self.seq}" if self.seq is not None else "mission"
-        return f"{where}: {self.field}: {self.reason} ({self.result_name})"
+        return f"{where}: {self.field}: {self.reason}"
+
+    def __str__(self) -> str:
+        return f"{self.text} ({self.result_name})"
 
 
 # Parameter rules: return None if fine, else a reason. "ANY" params are Empty/Reserved
@@ -439,12 +447,11 @@ def _check_position(item: MissionItem, spec: CommandSpec, home: Optional[Sequenc
                                f"{spec.name}: altitude {item.z} is not a finite number")
         else:
             if item.frame in AMSL_FRAMES:
-                rel = item.z - home[2] if home is not None else None
-                bad = (abs(rel) > limits.max_altitude_m if rel is not None
-                       else not -500.0 <= item.z <= MAX_TERRAIN_M + limits.max_altitude_m)
-            elif item.frame == mavlink.MAV_FRAME_LOCAL_NED:
-                bad = abs(item.z) > limits.max_altitude_m
-            else:
+                if home is not None:
+                    bad = abs(item.z - home[2]) > limits.max_altitude_m
+                else:  # no home yet: only an Earth-sized sanity bound
+                    bad = not -500.0 <= item.z <= MAX_TERRAIN_M + limits.max_altitude_m
+            else:  # relative to home, or local (NED z down / ENU z up): |z| is the height
                 bad = abs(item.z) > limits.max_altitude_m
             if bad:
                 return Problem(s, R.MAV_MISSION_INVALID_PARAM7, "z (altitude)",
@@ -517,6 +524,16 @@ def _check_polygons(items: Sequence[MissionItem]) -> list[Problem]:
     return []
 
 
+def statustext_chunks(text: str, severity: int, text_id: int, max_chunks: int = 4) -> list:
+    """STATUSTEXT messages for ``text``: one if it fits 50 characters, else MAVLink 2 chunks
+    (same ``id``, rising ``chunk_seq``, the last one shorter than 50: NUL-terminated)."""
+    data = text.encode("ascii", "replace")[:50 * max_chunks - 1]
+    if len(data) <= 50:
+        return [mavlink.MAVLink_statustext_message(severity, data, 0, 0)]
+    return [mavlink.MAVLink_statustext_message(severity, data[i:i + 50], text_id, k)
+            for k, i in enumerate(range(0, len(data) + 1, 50))]
+
+
 # --- vehicle side ----------------------------------------------------------------------------
 
 @dataclass
@@ -546,7 +563,9 @@ class MissionServer:
     ``send(msg, peer)`` transmits a reply to the peer a request came from (peers are
     opaque to the server: whatever the caller passes to ``handle``). ``now()`` is a
     monotonic clock in seconds, used only for protocol retries. ``on_changed(type,
-    items)`` is called after a list was replaced (upload accepted, or cleared);
+    items)`` is called when a list was replaced (upload complete and valid, or cleared),
+    before the client is sent MISSION_ACK ACCEPTED; raising ValueError there refuses the
+    change (old list restored, ACK MAV_MISSION_ERROR with the reason);
     ``on_set_current(seq)`` on a valid MISSION_SET_CURRENT (the navigator should then
     emit MISSION_CURRENT, as the spec asks). ``home`` (lat, lon, alt AMSL) enables the
     distance checks; set it when the vehicle knows its home.
@@ -572,6 +591,7 @@ class MissionServer:
         self.max_retries = max_retries
         self._lists: dict[int, list[MissionItem]] = {t: [] for t in MISSION_TYPES}
         self._upload: Optional[_Upload] = None
+        self._text_id = 0
         self._done: Optional[_Done] = None
         self._handlers = {
             "MISSION_COUNT": self._on_count,
@@ -639,7 +659,9 @@ class MissionServer:
         self._send(mavlink.MAVLink_mission_ack_message(client[0], client[1], result, mission_type), peer)
 
     def _statustext(self, peer, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> None:
-        self._send(mavlink.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace")), peer)
+        self._text_id = self._text_id % 65535 + 1
+        for msg in statustext_chunks(text, severity, self._text_id):
+            self._send(msg, peer)
 
     def _reject(self, client, peer, mission_type: int, result: int, why: str) -> None:
         log.warning("mission %s from %s rejected: %s (%s)", type_name(mission_type), client, why,
@@ -712,7 +734,7 @@ class MissionServer:
         problem = check_item(item, expected, up.mission_type, self.home, self.limits)
         if problem is not None:
             self._upload = None
-            self._reject(client, peer, up.mission_type, problem.result, str(problem))
+            self._reject(client, peer, up.mission_type, problem.result, problem.text)
             return
         up.legacy = msg.get_type() == "MISSION_ITEM"
         up.peer = peer
@@ -725,17 +747,24 @@ class MissionServer:
         problems = validate(up.items, up.mission_type, self.home, self.limits)
         if problems:
             p = problems[0]
-            self._reject(client, peer, up.mission_type, p.result, str(p))
+            self._reject(client, peer, up.mission_type, p.result, p.text)
             return
         self._replace(up.mission_type, up.items, client, peer)
 
     def _replace(self, mt: int, items: list[MissionItem], client, peer) -> None:
+        # the new list is in place (and the vehicle told) before the client hears ACCEPTED
+        old = self._lists[mt]
         self._lists[mt] = items
+        if self.on_changed is not None:
+            try:
+                self.on_changed(mt, list(items))
+            except ValueError as exc:  # the vehicle refuses this list now (e.g. busy)
+                self._lists[mt] = old
+                self._reject(client, peer, mt, R.MAV_MISSION_ERROR, str(exc))
+                return
         self._done = _Done(client, peer, mt, len(items), self.now())
         log.info("mission: %s replaced, %d items from %s", type_name(mt), len(items), client)
         self._ack(client, peer, mt, ACCEPTED)
-        if self.on_changed is not None:
-            self.on_changed(mt, list(items))
 
     def _on_request_list(self, msg, peer) -> None:
         client = self._client(msg)
@@ -786,13 +815,19 @@ class MissionServer:
             return
         self._upload = None
         types = MISSION_TYPES if mt == ALL_TYPES else (mt,)
+        old = {t: self._lists[t] for t in types}
         for t in types:
             self._lists[t] = []
+        if self.on_changed is not None:
+            try:
+                for t in types:
+                    self.on_changed(t, [])
+            except ValueError as exc:
+                self._lists.update(old)
+                self._reject(client, peer, mt, R.MAV_MISSION_ERROR, str(exc))
+                return
         log.info("mission: cleared %s for %s", type_name(mt), client)
         self._ack(client, peer, mt, ACCEPTED)
-        if self.on_changed is not None:
-            for t in types:
-                self.on_changed(t, [])
 
     def _on_set_current(self, msg, peer) -> None:
         seq = int(msg.seq)
@@ -869,28 +904,29 @@ class MissionUpload(Transaction):
         self._started = now
         self._send_count(now)
 
-    def on_message(self, msg) -> None:
+    def on_message(self, msg) -> bool:
         t = msg.get_type()
         if t not in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
-            return
+            return False
         if not self.conn.addressed_to_me(msg) or _mt(msg) != self.mission_type:
-            return
+            return False
         now = self.conn.now()
         if t == "MISSION_ACK":
             if msg.type == ACCEPTED:
                 # an ACCEPTED before our last item went out is a stale ack of an earlier transfer
                 if not self.items or self._last_sent == len(self.items) - 1:
                     self.finish(ACCEPTED)
-                return
+                return True
             self.fail(MissionError(f"{self._what()} rejected: {result_name(msg.type)}{self.vehicle_said()}",
                                    int(msg.type)))
-            return
+            return True
         seq = int(msg.seq)
         if not 0 <= seq < len(self.items):
             log.warning("%s: vehicle requested item %d", self._what(), seq)
-            return
+            return True
         self._requested = True
         self._send_item(seq, t == "MISSION_REQUEST", now)
+        return True
 
     def on_poll(self, now: float) -> None:
         if now - self._started > self.timeout:
@@ -950,18 +986,18 @@ class MissionDownload(Transaction):
         self._started = now
         self._send_next(now)
 
-    def on_message(self, msg) -> None:
+    def on_message(self, msg) -> bool:
         t = msg.get_type()
         if t not in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"):
-            return
+            return False
         if not self.conn.addressed_to_me(msg) or _mt(msg) != self.mission_type:
-            return
+            return False
         now = self.conn.now()
         if t == "MISSION_ACK":
             if msg.type != ACCEPTED:
                 self.fail(MissionError(f"{self._what()} refused: {result_name(msg.type)}{self.vehicle_said()}",
                                        int(msg.type)))
-            return
+            return True
         if t == "MISSION_COUNT":
             if self.count is None:
                 self.count = int(msg.count)
@@ -970,15 +1006,16 @@ class MissionDownload(Transaction):
                     self.finish([])
                 else:
                     self._send_next(now)
-            return
+            return True
         if self.count is None or int(msg.seq) != len(self.items):
-            return  # a duplicate or an item of somebody else's download
+            return True  # a duplicate
         self.items.append(MissionItem.from_msg(msg))
         if len(self.items) == self.count:
             self._ack(ACCEPTED)
             self.finish(self.items)
         else:
             self._send_next(now)
+        return True
 
     def on_poll(self, now: float) -> None:
         if now - self._started > self.timeout:
@@ -1014,14 +1051,15 @@ class MissionClear(Transaction):
     def begin(self, now: float) -> None:
         self._send(now)
 
-    def on_message(self, msg) -> None:
+    def on_message(self, msg) -> bool:
         if msg.get_type() != "MISSION_ACK" or not self.conn.addressed_to_me(msg) or _mt(msg) != self.mission_type:
-            return
+            return False
         if msg.type == ACCEPTED:
             self.finish(ACCEPTED)
         else:
             self.fail(MissionError(f"{type_name(self.mission_type)} clear refused: {result_name(msg.type)}"
                                    f"{self.vehicle_said()}", int(msg.type)))
+        return True
 
     def on_poll(self, now: float) -> None:
         if now - self._sent_at >= self.retry_interval:
