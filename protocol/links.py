@@ -3,7 +3,8 @@
 URLs (the pymavlink spellings users already know):
 
 * ``udpin:HOST:PORT``   bind HOST:PORT, answer whoever writes to it;
-* ``udpout:HOST:PORT``  send to HOST:PORT from an ephemeral local port;
+* ``udpout:HOST:PORT``  send to HOST:PORT from an ephemeral local port, and accept
+  datagrams from that address only;
 * ``udp:LHOST:LPORT>RHOST:RPORT``  bind LHOST:LPORT and send to RHOST:RPORT by
   default, answering other senders too (how a vehicle serves 14540+i / 14550);
 * ``serial:/dev/ttyX[:BAUD]``  a serial line (or one end of a pseudo-terminal).
@@ -49,6 +50,7 @@ class LinkStats:
     bad_frames: int = 0        # CRC errors, truncated or unparseable bytes
     unknown_messages: int = 0  # well-formed frames with ids outside the dialect
     send_errors: int = 0
+    foreign_datagrams: int = 0  # from senders a connected link does not talk to
 
 
 def new_codec(source_system: int, source_component: int) -> mavlink.MAVLink:
@@ -131,7 +133,7 @@ class UdpLink(Link):
 
     def __init__(self, bind: Optional[tuple[str, int]] = None,
                  default_peer: Optional[tuple[str, int]] = None,
-                 learn_peers: bool = True, **kw) -> None:
+                 learn_peers: bool = True, only_default_peer: bool = False, **kw) -> None:
         super().__init__(**kw)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -147,6 +149,7 @@ class UdpLink(Link):
         self.sock.setblocking(False)
         self.default_peer = default_peer
         self.learn_peers = learn_peers
+        self.only_default_peer = only_default_peer and default_peer is not None
         self.peers: list[Peer] = []  # most recent last
         if default_peer is not None:
             self.peers.append(default_peer)
@@ -184,6 +187,9 @@ class UdpLink(Link):
                 if exc.errno in (errno.ECONNREFUSED, errno.EAGAIN):
                     continue
                 raise
+            if self.only_default_peer and peer != self.default_peer:
+                self.stats.foreign_datagrams += 1
+                continue
             if self.learn_peers and peer not in self.peers:
                 self.peers.append(peer)
                 if len(self.peers) > MAX_PEERS:
@@ -295,7 +301,8 @@ def open_link(url: str, source_system: int = 1, source_component: int = 1,
     if kind == "udpin":
         return UdpLink(bind=_host_port(rest, url), **kw)
     if kind == "udpout":
-        return UdpLink(default_peer=_host_port(rest, url), **kw)
+        # a connected link: talks to that one address and ignores everyone else
+        return UdpLink(default_peer=_host_port(rest, url), learn_peers=False, only_default_peer=True, **kw)
     if kind == "udp":
         local, sep, remote = rest.partition(">")
         if not sep:

@@ -143,7 +143,14 @@ class SitlHost:
                 self._on_clock()
 
     def _on_daq(self, v: SimVehicle) -> None:
-        for msg, _peer in v.link.recv():
+        for msg, peer in v.link.recv():
+            if msg.get_srcSystem() != v.sysid:
+                v.rejected += 1  # not this DAQ's vehicle: never let it steer the plant
+                continue
+            if peer not in v.link.peers:
+                # the vehicle's (latest) address; a restarted onboard process takes over
+                log.info("vehicle %d on the DAQ link from %s", v.sysid, peer)
+                v.link.peers[:] = [peer]
             if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
                 a = decode_actuator(msg)
                 if a is None:

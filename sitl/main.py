@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.vehicles):
             url = args.daq[i] if i < len(args.daq) else ports.daq_url_sitl(i)
             link = open_link(url, source_system=i + 1, source_component=200, fast=DAQ_FAST_CODEC)
+            if hasattr(link, "learn_peers"):
+                link.learn_peers = False  # the host binds the vehicle's address itself
             s = world.spawns[i]
             plant.set_state(i, p=s.p, euler=(0.0, 0.0, s.yaw_rad))
             vehicles.append(SimVehicle(i, link, SensorSuite(world.sensors, args.seed, i)))
