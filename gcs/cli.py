@@ -53,8 +53,7 @@ class CliError(Exception):
 def _connect(args) -> VehicleSession:
     ports = PortPlan(offset=args.port_offset)
     s = VehicleSession(args.vehicle, ports)
-    s.conn.heartbeat()
-    if s.conn.wait_heartbeat(timeout=args.timeout) is None:
+    if not s.connect(timeout=args.timeout):
         s.close()
         raise CliError(f"vehicle {args.vehicle} (system id {args.vehicle + 1}) does not answer on "
                        f"udp 127.0.0.1:{ports.gcs_local(args.vehicle)}; is the swarm running?", 3)
@@ -175,16 +174,15 @@ def cmd_status(args) -> int:
     rows = []
     for i in indices:
         s = VehicleSession(i, ports)
-        s.conn.heartbeat()
-        hb = s.conn.wait_heartbeat(timeout=args.timeout)
-        if hb is not None:
+        hb = s.connect(timeout=args.timeout)
+        if hb:
             deadline = time.monotonic() + 0.5
             while time.monotonic() < deadline:
                 s.drain()
                 time.sleep(0.02)
         v = s.view
         s.close()
-        if hb is None:
+        if not hb:
             rows.append(f"{i:>3} {i + 1:>5}  no answer")
             continue
         mode = v.mode.label if v.mode else f"custom {v.custom_mode:#x}"

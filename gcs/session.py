@@ -98,6 +98,17 @@ class VehicleSession:
         self.conn = Connection(link, self.sysid, source_system=source_system)
         self.view = VehicleView(self.sysid)
 
+    def connect(self, timeout: float = 5.0) -> bool:
+        """Announce ourselves (GCS heartbeats, 2 Hz) until the vehicle's heartbeat arrives."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.conn.heartbeat()
+            hb = self.conn.wait_for("HEARTBEAT", timeout=min(0.5, max(0.0, deadline - time.monotonic())))
+            if hb is not None:
+                self.view.apply(hb)
+                return True
+        return False
+
     def drain(self) -> None:
         """Apply everything received so far to the view (non-blocking)."""
         self.conn.pump()
