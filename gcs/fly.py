@@ -160,9 +160,13 @@ def summary(run: MissionRun, tick: Optional[Tick], wall_s: float) -> dict:
     }
 
 
+FLY_TICK_HZ = 10.0  # the mission script needs no more; each tick is four extra process wake-ups
+
+
 def fly(items: list[MissionItem], home: Home, spec: SwarmSpec, tick_timeout_s: float = 30.0) -> dict:
     """Fly ``items`` with one vehicle in lockstep; return the summary dict."""
     spec.lockstep = True
+    spec.tick_hz = FLY_TICK_HZ
     spec.wait_clock = True
     spec.home = tuple(home)
     if spec.log_dir is None:

@@ -48,35 +48,33 @@ def mix(u: Sequence[float], limits: MixerLimits = MixerLimits()) -> tuple[list[f
     """u = [u_phi, u_theta, u_psi, u_z] -> motor PWM v_r, saturated.
 
     Attitude inputs are first limited to +-u_att_max (Remark 3.6.4). If a motor
-    would then leave [pwm_min, pwm_max], the yaw input is sacrificed first and the
-    collective is shifted so roll/pitch authority is kept, as flight stacks do;
-    only then is each motor clipped. Returns (v, saturated).
-    A non-finite input yields all motors at pwm_min (and saturated=True).
+    would then leave [pwm_min, pwm_max], the yaw input is reduced first (to what the
+    roll/pitch spread leaves room for) and the collective is shifted so roll/pitch
+    authority is kept, as flight stacks do; only then is each motor clipped.
+    Returns (v, saturated). A non-finite input yields all motors at pwm_min.
     """
     up, ut, us, uz = u
-    if not all(math.isfinite(x) for x in (up, ut, us, uz)):
+    if not math.isfinite(up + ut + us + uz):
         return [limits.pwm_min] * 4, True
     a = limits.u_att_max
     sat = False
-    lim = lambda x: min(a, max(-a, x))
-    up2, ut2, us2 = lim(up), lim(ut), lim(us)
-    sat = (up2, ut2, us2) != (up, ut, us)
+    if not -a <= up <= a:
+        up, sat = (a if up > 0 else -a), True
+    if not -a <= ut <= a:
+        ut, sat = (a if ut > 0 else -a), True
+    if not -a <= us <= a:
+        us, sat = (a if us > 0 else -a), True
     lo, hi = limits.pwm_min, limits.pwm_max
-
-    def motors(us_, uz_):
-        return [up2 + us_ + uz_, -up2 + us_ + uz_, ut2 - us_ + uz_, -ut2 - us_ + uz_]
-
-    v = motors(us2, uz)
-    if min(v) < lo or max(v) > hi:
-        sat = True
-        # drop yaw until the roll/pitch spread fits, then recentre the collective
-        spread = max(abs(up2), abs(ut2))
-        room = 0.5 * (hi - lo) - spread
-        us2 = max(-room, min(room, us2)) if room > 0 else 0.0
-        v = motors(us2, uz)
-        if max(v) > hi:
-            uz -= max(v) - hi
-        elif min(v) < lo:
-            uz += lo - min(v)
-        v = motors(us2, uz)
-    return [min(hi, max(lo, x)) for x in v], sat
+    v = [up + us + uz, -up + us + uz, ut - us + uz, -ut - us + uz]
+    if min(v) >= lo and max(v) <= hi:
+        return v, sat
+    # drop yaw until the roll/pitch spread fits, then recentre the collective
+    room = 0.5 * (hi - lo) - max(abs(up), abs(ut))
+    us = max(-room, min(room, us)) if room > 0 else 0.0
+    v = [up + us + uz, -up + us + uz, ut - us + uz, -ut - us + uz]
+    if max(v) > hi:
+        uz -= max(v) - hi
+    elif min(v) < lo:
+        uz += lo - min(v)
+    v = [up + us + uz, -up + us + uz, ut - us + uz, -ut - us + uz]
+    return [min(hi, max(lo, x)) for x in v], True

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.daq import SensorFrame
-from protocol.frames import rotation_matrix
 
 DEG = math.pi / 180.0
 G0 = 9.80665
@@ -67,25 +66,38 @@ class SensorSpec:
 
 
 def _quantize(x: float, lsb: float, rng: float) -> float:
-    x = max(-rng, min(rng, x))
+    if x > rng:
+        x = rng
+    elif x < -rng:
+        x = -rng
     return round(x / lsb) * lsb
 
 
 class SensorSuite:
     """Samples one vehicle's DAQ sensors from its true state."""
 
-    BLOCK = 256  # noise samples drawn per refill; fixed, so streams do not depend on timing
-    CHANNELS = 13  # gyro 3, accel 3, mag 3, sonar 1, mocap pos 3 (att uses extra 3 below)
+    BLOCK = 256    # noise samples drawn per refill; fixed, so streams do not depend on timing
+    CHANNELS = 16  # gyro 3, accel 3, mag 3, sonar 1, mocap position 3, mocap attitude 3
 
     def __init__(self, spec: SensorSpec, seed: int, vehicle: int):
         self.spec = spec
         self.rng = np.random.default_rng([seed, vehicle])
         self._noise: list[list[float]] = []
         self._k = self.BLOCK
+        imu, son, mc = spec.imu, spec.sonar, spec.mocap
+        on = 1.0 if spec.noise else 0.0
+        # per-channel noise std (and gyro mean), precomputed
+        self._g_std = on * math.sqrt(imu.gyro_noise_var_radps2)
+        self._g_mean = on * imu.gyro_noise_mean_radps
+        self._a_std = on * imu.accel_noise_std_mps2
+        self._m_std = on * imu.mag_noise_std_gauss
+        self._s_std = on * son.noise_std_m
+        self._p_std = on * mc.pos_noise_std_m
+        self._e_std = on * mc.att_noise_std_rad
 
     def _draw(self) -> list[float]:
         if self._k >= self.BLOCK:
-            self._noise = self.rng.standard_normal((self.BLOCK, self.CHANNELS + 3)).tolist()
+            self._noise = self.rng.standard_normal((self.BLOCK, self.CHANNELS)).tolist()
             self._k = 0
         n = self._noise[self._k]
         self._k += 1
@@ -95,42 +107,43 @@ class SensorSuite:
                gravity: float) -> SensorFrame:
         """One DAQ frame for the true ``state`` (QballPlant.state dict) at ``time_usec``."""
         s = self.spec
-        n = self._draw() if s.noise else [0.0] * (self.CHANNELS + 3)
+        imu = s.imu
+        n = self._draw()
         phi, theta, psi = state["euler"]
         dphi, dtheta, dpsi = state["w"]
-        R = rotation_matrix(phi, theta, psi)
         cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
-        # body rates from Euler rates (Z-Y-X kinematics)
-        rates = (dphi - st * dpsi, cf * dtheta + sf * ct * dpsi, -sf * dtheta + cf * ct * dpsi)
-        imu = s.imu
-        g_std = math.sqrt(imu.gyro_noise_var_radps2) if s.noise else 0.0
-        g_mean = imu.gyro_noise_mean_radps if s.noise else 0.0
-        gyro = tuple(_quantize(r + g_mean + g_std * n[k], imu.gyro_lsb_radps, imu.gyro_range_radps)
-                     for k, r in enumerate(rates))
-        # specific force in the body frame: R^T (a + g e_z)
-        f = (accel_world[0], accel_world[1], accel_world[2] + gravity)
-        fb = [R[0][k] * f[0] + R[1][k] * f[1] + R[2][k] * f[2] for k in range(3)]
-        accel = tuple(_quantize(fb[k] + imu.accel_noise_std_mps2 * n[3 + k], imu.accel_lsb_mps2,
-                                imu.accel_range_mps2) for k in range(3))
-        B = imu.earth_field_gauss
-        mb = [R[0][k] * B[0] + R[1][k] * B[1] + R[2][k] * B[2] for k in range(3)]
-        mag = tuple(_quantize(mb[k] + imu.mag_noise_std_gauss * n[6 + k], imu.mag_lsb_gauss,
-                              imu.mag_range_gauss) for k in range(3))
+        cp, sp = math.cos(psi), math.sin(psi)
+        # columns of R = R_b2i (3.8); body components of a world vector w are (R^T w)_k = col_k . w
+        c0 = (cp * ct, sp * ct, -st)
+        c1 = (-sp * cf + cp * st * sf, cp * cf + sp * st * sf, ct * sf)
+        c2 = (sp * sf + cp * st * cf, -cp * sf + sp * st * cf, ct * cf)
+        q = _quantize
+        # gyro: body rates from Euler rates (Z-Y-X kinematics), noise of Section 5.8.3
+        gm, gs, glsb, grng = self._g_mean, self._g_std, imu.gyro_lsb_radps, imu.gyro_range_radps
+        gyro = (q(dphi - st * dpsi + gm + gs * n[0], glsb, grng),
+                q(cf * dtheta + sf * ct * dpsi + gm + gs * n[1], glsb, grng),
+                q(-sf * dtheta + cf * ct * dpsi + gm + gs * n[2], glsb, grng))
+        # accelerometer: specific force R^T (a + g e_z)
+        fx, fy, fz = accel_world[0], accel_world[1], accel_world[2] + gravity
+        a_s, alsb, arng = self._a_std, imu.accel_lsb_mps2, imu.accel_range_mps2
+        accel = (q(c0[0] * fx + c0[1] * fy + c0[2] * fz + a_s * n[3], alsb, arng),
+                 q(c1[0] * fx + c1[1] * fy + c1[2] * fz + a_s * n[4], alsb, arng),
+                 q(c2[0] * fx + c2[1] * fy + c2[2] * fz + a_s * n[5], alsb, arng))
+        bx, by, bz = imu.earth_field_gauss
+        m_s, mlsb, mrng = self._m_std, imu.mag_lsb_gauss, imu.mag_range_gauss
+        mag = (q(c0[0] * bx + c0[1] * by + c0[2] * bz + m_s * n[6], mlsb, mrng),
+               q(c1[0] * bx + c1[1] * by + c1[2] * bz + m_s * n[7], mlsb, mrng),
+               q(c2[0] * bx + c2[1] * by + c2[2] * bz + m_s * n[8], mlsb, mrng))
         # sonar: slant range to the floor along -z_b
         p = state["p"]
         tilt = cf * ct
-        height = p[2]
-        if tilt > 0.2:
-            rng = height / tilt + s.sonar.noise_std_m * n[9]
-        else:
-            rng = float("inf")
-        valid = s.sonar.min_range_m <= rng <= s.sonar.max_range_m
-        sonar = min(max(rng, s.sonar.min_range_m), s.sonar.max_range_m)
-        mc = s.mocap
-        mp = (p[0] + mc.pos_noise_std_m * n[10], p[1] + mc.pos_noise_std_m * n[11],
-              p[2] + mc.pos_noise_std_m * n[12])
-        me = (phi + mc.att_noise_std_rad * n[13], theta + mc.att_noise_std_rad * n[14],
-              psi + mc.att_noise_std_rad * n[15])
+        rng = p[2] / tilt + self._s_std * n[9] if tilt > 0.2 else math.inf
+        son = s.sonar
+        valid = son.min_range_m <= rng <= son.max_range_m
+        sonar = min(max(rng, son.min_range_m), son.max_range_m)
+        ps, es = self._p_std, self._e_std
         return SensorFrame(time_usec=time_usec, accel=accel, gyro=gyro, mag=mag,
-                           sonar_m=sonar, sonar_valid=valid, mocap_p=mp, mocap_euler=me,
+                           sonar_m=sonar, sonar_valid=valid,
+                           mocap_p=(p[0] + ps * n[10], p[1] + ps * n[11], p[2] + ps * n[12]),
+                           mocap_euler=(phi + es * n[13], theta + es * n[14], psi + es * n[15]),
                            mocap_valid=True)
