@@ -113,3 +113,42 @@ def test_position_gain_from_dare_is_stable():
     L = np.array(l).reshape(3, 1)
     eig = np.linalg.eigvals((np.eye(3) - L @ np.array([[1.0, 0, 0]])) @ A)
     assert np.all(np.abs(eig) < 1)
+
+
+def _fly_sideways(compensate: bool) -> float:
+    """Worst roll/pitch estimation error while the baseline flies 2 m sideways (a navigator
+    min-jerk segment), in-process."""
+    from onboard.control.base import Reference
+    from onboard.trajectory import Segment
+    from onboard.control.baseline import BaselineController
+    from onboard.estimation.estimator import EstimatorParams, StateEstimator
+    from onboard.mixer import mix
+    from sitl.qball import QballParams, QballPlant, effective_inputs
+    from sitl.sensors import SensorSpec, SensorSuite
+    plant = QballPlant([QballParams()])
+    plant.set_state(0, p=(0, 0, 1.0), hover=True)
+    sens = SensorSuite(SensorSpec(), 11, 0)
+    est = StateEstimator(EstimatorParams(accel_compensation=compensate))
+    ctl = BaselineController()
+    u, worst = (0.0, 0.0, 0.0, 0.0286), 0.0
+    seg = Segment.plan((0.0, 0.0, 1.0), (2.0, 0.0, 1.0), 2.0, v_max=1.0, a_max=1.0)
+    for k in range(int(12 / 0.005)):
+        t = k * 0.005
+        st = plant.state(0)
+        e = est.update(sens.sample(k * 5000, st, plant.acceleration(0), 9.81), u)
+        p, vd, a = seg.sample(t)
+        v, _ = mix(ctl.update(e, Reference(p=p, v=vd, a=a)).u)
+        u = effective_inputs(v)
+        plant.step([v], 0.005)
+        if t > 1:
+            worst = max(worst, abs(e.euler[0] - st["euler"][0]), abs(e.euler[1] - st["euler"][1]))
+        if worst > 1.0:
+            break
+    return worst
+
+
+def test_uncompensated_accelerometer_loses_the_attitude_in_flight():
+    """(3.9)-(3.10) as printed read 'level' whenever a quadrotor accelerates; with the
+    motion-capture acceleration removed first, the estimate stays on the true attitude."""
+    assert _fly_sideways(compensate=True) < 0.1
+    assert _fly_sideways(compensate=False) > 0.3
