@@ -48,7 +48,7 @@ import numpy as np
 import scipy.linalg as la
 
 from onboard.control.alqt import DtClock, angles_from_f1, apply_gains
-from onboard.control.backstepping import (PPB_ALTITUDE_472, PPB_LATERAL_472, BacksteppingGains,
+from onboard.control.backstepping import (PPB_ALTITUDE_472, PPB_LATERAL_STABLE, BacksteppingGains,
                                           BacksteppingPosition, PPBParams)
 from onboard.control.base import ControlCommand, Estimate, Reference
 from onboard.control.ls_identification import CH4_LS, AttitudeLS3, LSParams
@@ -56,6 +56,7 @@ from onboard.control.registry import register
 from sitl.qball import QballParams
 
 AXES = ("phi", "theta", "psi")
+_KEYS = tuple(("T_" + a, "z6_" + a, "sat_" + a, "a1_" + a, "a2_" + a, "a3_" + a) for a in AXES)
 
 
 def wrap_pi(a: float) -> float:
@@ -166,7 +167,7 @@ class AttitudeBSGains:
 class Chapter4Gains:
     pos: BacksteppingGains = field(default_factory=BacksteppingGains)
     att: AttitudeBSGains = field(default_factory=AttitudeBSGains)
-    ppb_lateral: PPBParams = PPB_LATERAL_472
+    ppb_lateral: PPBParams = PPB_LATERAL_STABLE   # 4.7.2 with rho_linf 0.08 -> 0.7 m (backstepping.py)
     ppb_altitude: PPBParams = PPB_ALTITUDE_472
 
 
@@ -244,15 +245,15 @@ class Chapter4Controller:
                 lo, hi = self.bounds[i]
                 self.theta[i] = [t[0] + dt * d1, t[1] + dt * d2, min(hi, max(lo, t[2] + dt * d3))]
             ui = T / self.K
+            kT, kz, ks, k1, k2, k3 = _KEYS[i]
             if abs(ui) > a.u_att_max:
                 ui = a.u_att_max if ui > 0 else -a.u_att_max
-                terms["sat_" + AXES[i]] = 1.0
+                terms[ks] = 1.0
             u[i] = ui
-            terms["T_" + AXES[i]] = T
-            terms["z6_" + AXES[i]] = z6
+            terms[kT] = T
+            terms[kz] = z6
             if self.adaptation != "none":
-                t = self.theta[i]
-                terms["a1_" + AXES[i]], terms["a2_" + AXES[i]], terms["a3_" + AXES[i]] = t
+                terms[k1], terms[k2], terms[k3] = self.theta[i]
         terms["tilt_lim"] = float(lim)
         return ControlCommand(u=(u[0], u[1], u[2], uz), euler_d=tuple(euler_d), terms=terms)
 

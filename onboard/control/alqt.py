@@ -270,7 +270,12 @@ class ALQTGains:
     u_att_max: float = 0.025           # Remark 3.6.4 limit, PWM
     yaw_kp: float = 0.015              # K_p,psi of 3.8.2
     yaw_kd: float = 0.004              # rate damping added to (3.37), see pid.yaw_law
-    pos: PositionPDGains = field(default_factory=PositionPDGains)
+    # Chapter 3 flew attitude references only, so it prints no position gains. The chapter-5
+    # PD (0.7, 0.4) on top of this ALQT loop is unstable on the linearised cascade for
+    # theta* <= ~26 (e.g. our 1.3x-inertia test vehicle); (0.2, 0.25) is stable for every
+    # matched theta in [10, 49] and for every under-estimate theta-hat <= theta* (the LS starts
+    # at the lower bound and approaches from below). tests/test_alqt.py checks both.
+    pos: PositionPDGains = field(default_factory=lambda: PositionPDGains(0.2, 0.25))
     alt: AltitudePIDGains = field(default_factory=AltitudePIDGains)
     theta_tol: float = 1e-9            # recompute P-bar when theta-hat moved more than this
 
@@ -283,6 +288,8 @@ class ALQTAxis:
         self.Q, self.R = gains.Q, gains.R
         self.umax = gains.u_att_max
         self.tol = gains.theta_tol
+        if not gains.ls.lower > 0:
+            raise ValueError("theta = 1/J needs a positive lower bound")
         self.ls = RateInertiaLS(2.0 * self.l * self.K, self.b, gains.ls)
         self.reset()
 

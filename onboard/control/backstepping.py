@@ -5,14 +5,19 @@ Error transformation (4.11)-(4.14), per axis j in {x, y, z}, e_j = p_j - p_jd (4
     rho_j(t) = (rho_j0 - rho_jinf) e^{-k_j t} + rho_jinf                          (4.11)
     -delta_low rho_j < e_j < delta_up rho_j                                         (4.12)
     S(eps) = (delta_up e^{eps+c} - delta_low e^{-(eps+c)}) / (e^{eps+c} + e^{-(eps+c)}),
-    c = ln(delta_up/delta_low)/2,  Lambda = e/rho,  eps = S^-1(Lambda)             (4.13)
+    Lambda = e/rho,  eps = S^-1(Lambda)                                             (4.13)
 
-Solving S(eps) = Lambda gives eps = 1/2 ln(delta_low (Lambda + delta_low)) -
-1/2 ln(delta_up (delta_up - Lambda)). The printed (4.13), 1/2 ln(du L + du dl) -
-1/2 ln(du dl - du L), equals this only when delta_up = delta_low: it is singular at
-Lambda = delta_low instead of delta_up and is not S^-1 otherwise (tests/test_backstepping.py).
-Its derivative (4.14), Theta = 1/(2 rho) (1/(Lambda + dl) - 1/(Lambda - du)), *is* the
-derivative of the correct inverse, so we follow the math.
+Two misprints, found numerically (tests/test_backstepping.py):
+
+* With the printed shift c = ln(delta_up/delta_low)/2, S(0) = delta_up - delta_low, so property
+  (iii) S(0) = 0 fails whenever delta_up != delta_low (altitude of 4.7.2: S(0) = 0.6). A
+  controller using the exact inverse of that S drives e_z to 0.6 rho_z, not to 0 (observed in
+  simulation). Property (iii) holds with c = ln(delta_low/delta_up)/2, which we use.
+* With that c, S^-1(Lambda) = 1/2 ln(du (Lambda + dl)) - 1/2 ln(dl (du - Lambda)). The printed
+  (4.13), 1/2 ln(du L + du dl) - 1/2 ln(du dl - du L), has du L instead of dl L in its last term:
+  it is singular at Lambda = delta_low instead of delta_up and is the inverse of neither S unless
+  du = dl. Its derivative (4.14), Theta = 1/(2 rho)(1/(Lambda + dl) - 1/(Lambda - du)), is that
+  of the corrected inverse (the shift c is a constant), so (4.14)-(4.33) stand as printed.
 
 Lateral (4.15)-(4.23) for j in {x, y}:
     z1 = eps_j,  alpha1 = -k1 z1/Theta + v_jd + e rho-dot/rho,  z2 = v_j - alpha1,
@@ -63,6 +68,13 @@ class PPBParams:
 # Section 4.7.2 (simulation)
 PPB_LATERAL_472 = PPBParams(3.58, 0.08, 0.2, 0.7, 0.7)
 PPB_ALTITUDE_472 = PPBParams(1.25, 0.04, 0.3, 1.0, 0.4)
+# The 4.7.2 lateral funnel is not flyable: linearised about e = 0 at frozen rho, the lateral
+# loop (4.15)-(4.20) has stiffness Theta^2 = (D0/rho)^2 (D0 = (1/dl + 1/du)/2) and damping only
+# k1 + k2 = 0.5 1/s, and with the backstepping attitude loop (k6 = k7 = 5) and the motor lag in
+# the loop it is unstable for rho < rho_crit ~ 0.39 m (nominal J) / 0.47 m (1.3 J) / 0.58 m (2 J)
+# (tests/test_backstepping.py). In simulation the error leaves the funnel ~12 s into the 4.7.2
+# spiral. Nearest stable choice, used by default: the same parameters with rho_linf = 0.7 m.
+PPB_LATERAL_STABLE = PPBParams(3.58, 0.7, 0.2, 0.7, 0.7)
 # Section 4.7.3 (experiment)
 PPB_LATERAL_473 = PPBParams(2.3, 0.3, 0.2, 0.9, 1.0)
 PPB_ALTITUDE_473 = PPBParams(2.3, 0.3, 0.2, 1.0, 0.9)
@@ -75,9 +87,15 @@ def rho(t: float, p: PPBParams) -> tuple[float, float, float, float]:
     return a + p.rho_inf_m, -k * a, k * k * a, -k * k * k * a
 
 
-def S(eps: float, du: float, dl: float) -> float:
-    """The transformation S_j of Section 4.4.1 (properties (i)-(iii))."""
-    c = 0.5 * math.log(du / dl)
+def shift_c(du: float, dl: float) -> float:
+    """c that makes S(0) = 0 (property (iii)): ln(delta_low/delta_up)/2 (printed: the reciprocal)."""
+    return 0.5 * math.log(dl / du)
+
+
+def S(eps: float, du: float, dl: float, c: float | None = None) -> float:
+    """S_j of Section 4.4.1; ``c=None`` uses the corrected shift (S(0) = 0)."""
+    if c is None:
+        c = shift_c(du, dl)
     x = eps + c
     if x > 350.0:
         return du
@@ -87,13 +105,23 @@ def S(eps: float, du: float, dl: float) -> float:
     return (du * ep - dl * em) / (ep + em)
 
 
+def S_stated(eps: float, du: float, dl: float) -> float:
+    """S_j with the shift exactly as printed, c = ln(delta_up/delta_low)/2."""
+    return S(eps, du, dl, 0.5 * math.log(du / dl))
+
+
 def S_inv(lam: float, du: float, dl: float) -> float:
-    """The true inverse of S: 1/2 ln(dl (lam + dl)) - 1/2 ln(du (du - lam)), -dl < lam < du."""
+    """Inverse of S (corrected shift): 1/2 ln(du (lam + dl)) - 1/2 ln(dl (du - lam)), -dl < lam < du."""
+    return 0.5 * math.log(du * (lam + dl) / (dl * (du - lam)))
+
+
+def S_stated_inv(lam: float, du: float, dl: float) -> float:
+    """Exact inverse of ``S_stated`` (for the test that shows S_stated^-1(0) != 0)."""
     return 0.5 * math.log(dl * (lam + dl) / (du * (du - lam)))
 
 
 def S_inv_printed(lam: float, du: float, dl: float) -> float:
-    """(4.13) exactly as printed (only equal to S_inv when du == dl)."""
+    """(4.13) exactly as printed (equal to S_inv only when du == dl)."""
     return 0.5 * math.log(du * lam + du * dl) - 0.5 * math.log(du * dl - du * lam)
 
 
@@ -125,7 +153,7 @@ def transform(e: float, ed: float, edd: float, rr: tuple[float, float, float, fl
     Ld = (ed - L * Rd) / R
     A = 1.0 / (L + dl)
     B = 1.0 / (du - L)
-    eps = 0.5 * math.log(dl * (L + dl) / (du * (du - L)))
+    eps = 0.5 * math.log(du * (L + dl) / (dl * (du - L)))   # S_inv
     D = 0.5 * (A + B)
     D1 = 0.5 * (B * B - A * A)
     Th = D / R

@@ -45,7 +45,7 @@ with scipy at construction (and again, cached, if the sample time changes).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as la
@@ -81,6 +81,7 @@ class DiscreteFilter:
         self.y = 0.0
 
     def _disc(self, h: float):
+        """(Ad, B0, B1) as flat float tuples; x+ = Ad x + B0 u_prev + B1 u_new (B1 = 0 for ZOH)."""
         key = round(h, 9)
         if key in self._cache:
             return self._cache[key]
@@ -89,15 +90,16 @@ class DiscreteFilter:
             M = np.zeros((n + 1, n + 1))
             M[:n, :n], M[:n, n:] = A, B
             E = la.expm(M * h)
-            out = ([list(map(float, r)) for r in E[:n, :n]], [float(v) for v in E[:n, n]], None)
+            b0, b1 = E[:n, n], np.zeros(n)
         else:
             M = np.zeros((n + 2, n + 2))
             M[:n, :n], M[:n, n:n + 1] = A, B
             M[n, n + 1] = 1.0 / h
             E = la.expm(M * h)
             g1, g2 = E[:n, n], E[:n, n + 1]
-            out = ([list(map(float, r)) for r in E[:n, :n]], [float(v) for v in g1 - g2],
-                   [float(v) for v in g2])
+            b0, b1 = g1 - g2, g2
+        out = (tuple(float(v) for v in E[:n, :n].ravel()), tuple(float(v) for v in b0),
+               tuple(float(v) for v in b1))
         self._cache[key] = out
         return out
 
@@ -107,22 +109,41 @@ class DiscreteFilter:
         self.y = 0.0
 
     def step(self, u: float, dt: float) -> float:
-        if dt <= 0.0:  # repeated frame: no time has passed
+        if dt <= 0.0:  # repeated frame: no time has passed, only the input sample is recorded
             if self.hold == "foh":
                 self.u_last = u
+            self.y = sum(c * v for c, v in zip(self.C, self.x)) + self.D * u
             return self.y
         Ad, B0, B1 = self._coeffs if abs(dt - self.h) < 1e-12 else self._disc(dt)
-        x, n = self.x, self.n
         if self.hold == "zoh":
-            xn = [sum(Ad[i][j] * x[j] for j in range(n)) + B0[i] * u for i in range(n)]
-            self.x = xn
-            self.y = sum(c * v for c, v in zip(self.C, xn))
+            up = u
         else:
             up = u if self.u_last is None else self.u_last
-            xn = [sum(Ad[i][j] * x[j] for j in range(n)) + B0[i] * up + B1[i] * u for i in range(n)]
-            self.x = xn
             self.u_last = u
-            self.y = sum(c * v for c, v in zip(self.C, xn)) + self.D * u
+        x, n, C = self.x, self.n, self.C
+        # unrolled for the small orders used here (plain floats are ~10x cheaper than numpy)
+        if n == 1:
+            x0 = Ad[0] * x[0] + B0[0] * up + B1[0] * u
+            self.x = [x0]
+            y = C[0] * x0
+        elif n == 2:
+            x0 = Ad[0] * x[0] + Ad[1] * x[1] + B0[0] * up + B1[0] * u
+            x1 = Ad[2] * x[0] + Ad[3] * x[1] + B0[1] * up + B1[1] * u
+            self.x = [x0, x1]
+            y = C[0] * x0 + C[1] * x1
+        elif n == 3:
+            a, b, c = x
+            x0 = Ad[0] * a + Ad[1] * b + Ad[2] * c + B0[0] * up + B1[0] * u
+            x1 = Ad[3] * a + Ad[4] * b + Ad[5] * c + B0[1] * up + B1[1] * u
+            x2 = Ad[6] * a + Ad[7] * b + Ad[8] * c + B0[2] * up + B1[2] * u
+            self.x = [x0, x1, x2]
+            y = C[0] * x0 + C[1] * x1 + C[2] * x2
+        else:
+            xn = [sum(Ad[i * n + j] * x[j] for j in range(n)) + B0[i] * up + B1[i] * u
+                  for i in range(n)]
+            self.x = xn
+            y = sum(ci * v for ci, v in zip(C, xn))
+        self.y = y + self.D * u
         return self.y
 
 
@@ -214,13 +235,17 @@ class ScalarLS:
 
 
 class VectorLS:
-    """The n-parameter version (4.38): P is n x n, one component bounded by projection."""
+    """The n-parameter version (4.38): P is n x n, one component bounded by projection.
+
+    Same exact-step update as ``ScalarLS``; unrolled for n = 3 (the only size the thesis uses).
+    """
 
     def __init__(self, params: LSParams):
         params.validate()
         self.p = params
         self.n = len(params.theta0)
         self._pmax = params.P0 if params.p_max is None else params.p_max
+        self._eb = (None, 1.0, 0.0)
         self.reset()
 
     def reset(self) -> None:
@@ -231,39 +256,80 @@ class VectorLS:
         self.projected = False
 
     def update(self, z: float, phi, dt: float) -> list[float]:
-        if not (dt > 0.0 and math.isfinite(z) and all(math.isfinite(v) for v in phi)):
+        if not (dt > 0.0 and math.isfinite(z)):
             return self.theta
-        n, P, th = self.n, self.P, self.theta
-        b = self.p.beta
-        eb = math.exp(-b * dt)
-        gam = (1.0 - eb) / b if b > 0 else dt
-        m2 = 1.0 + self.p.alpha_n * sum(v * v for v in phi)
+        h, eb, gam = self._eb
+        if h != dt:
+            b = self.p.beta
+            eb = math.exp(-b * dt)
+            gam = (1.0 - eb) / b if b > 0 else dt
+            self._eb = (dt, eb, gam)
+        if self.n != 3:
+            return self._update_n(z, phi, eb, gam)
+        f0, f1, f2 = phi
+        if not (math.isfinite(f0) and math.isfinite(f1) and math.isfinite(f2)):
+            return self.theta
+        (p00, p01, p02), (_, p11, p12), (_, _, p22) = self.P
+        m2 = 1.0 + self.p.alpha_n * (f0 * f0 + f1 * f1 + f2 * f2)
         g = gam / m2
-        Pphi = [sum(P[i][j] * phi[j] for j in range(n)) for i in range(n)]
-        s = sum(p * f for p, f in zip(Pphi, phi))
-
-        def new_P(e):
-            # (e P^-1 + g phi phi')^-1 = (P - (g/e) Pphi Pphi'/(1 + (g/e) s)) / e
-            k = (g / e) / (1.0 + (g / e) * s)
-            return [[(P[i][j] - k * Pphi[i] * Pphi[j]) / e for j in range(n)] for i in range(n)]
-
-        Pn = new_P(eb)
-        if max(Pn[i][i] for i in range(n)) > self._pmax:
-            Pn = new_P(1.0)
-        self.eps = (z - sum(t * f for t, f in zip(th, phi))) / m2
-        k = gam * self.eps
-        cand = [th[i] + k * sum(Pn[i][j] * phi[j] for j in range(n)) for i in range(n)]
+        q0 = p00 * f0 + p01 * f1 + p02 * f2          # q = P phi
+        q1 = p01 * f0 + p11 * f1 + p12 * f2
+        q2 = p02 * f0 + p12 * f1 + p22 * f2
+        s = q0 * f0 + q1 * f1 + q2 * f2              # phi'P phi
+        # P+ = (e P^-1 + g phi phi')^-1 = (P - k q q')/e, k = (g/e)/(1 + (g/e) s)  (Sherman-Morrison)
+        e = eb
+        k = (g / e) / (1.0 + (g / e) * s)
+        if max(p00 - k * q0 * q0, p11 - k * q1 * q1, p22 - k * q2 * q2) / e > self._pmax:
+            e = 1.0                                  # bounded covariance: no forgetting this step
+            k = g / (1.0 + g * s)
+        t0, t1, t2 = self.theta
+        self.eps = (z - (t0 * f0 + t1 * f1 + t2 * f2)) / m2
+        c = gam * self.eps * (1.0 - k * s) / e       # theta+ = theta + gam eps P+ phi, P+ phi = q(1-ks)/e
+        cand = [t0 + c * q0, t1 + c * q1, t2 + c * q2]
         j = self.p.proj_index
         lo, hi = self.p.lower, self.p.upper
         if lo <= cand[j] <= hi:
-            self.theta, self.P, self.projected = cand, Pn, False
+            ie = 1.0 / e
+            a01, a02, a12 = (p01 - k * q0 * q1) * ie, (p02 - k * q0 * q2) * ie, (p12 - k * q1 * q2) * ie
+            self.P = [[(p00 - k * q0 * q0) * ie, a01, a02], [a01, (p11 - k * q1 * q1) * ie, a12],
+                      [a02, a12, (p22 - k * q2 * q2) * ie]]
+            self.theta = cand
+            self.projected = False
         else:
-            # P-metric projection onto the face theta_j = bound; P frozen
-            bnd = lo if cand[j] < lo else hi
-            d = (cand[j] - bnd) / P[j][j]
-            cand = [cand[i] - P[i][j] * d for i in range(n)]
-            cand[j] = bnd
-            self.theta, self.projected = cand, True
+            self._project(cand)
+        return self.theta
+
+    def _project(self, cand) -> None:
+        """P-metric projection onto the face theta_j = bound; P frozen (P-dot = 0)."""
+        P, j, n = self.P, self.p.proj_index, self.n
+        bnd = self.p.lower if cand[j] < self.p.lower else self.p.upper
+        d = (cand[j] - bnd) / P[j][j]
+        cand = [cand[i] - P[i][j] * d for i in range(n)]
+        cand[j] = bnd
+        self.theta, self.projected = cand, True
+
+    def _update_n(self, z, phi, eb, gam):
+        n, P, th = self.n, self.P, self.theta
+        if not all(math.isfinite(v) for v in phi):
+            return th
+        m2 = 1.0 + self.p.alpha_n * sum(v * v for v in phi)
+        g = gam / m2
+        q = [sum(P[i][j] * phi[j] for j in range(n)) for i in range(n)]
+        s = sum(a * f for a, f in zip(q, phi))
+        e = eb
+        k = (g / e) / (1.0 + (g / e) * s)
+        if max((P[i][i] - k * q[i] * q[i]) / e for i in range(n)) > self._pmax:
+            e, k = 1.0, g / (1.0 + g * s)
+        self.eps = (z - sum(t * f for t, f in zip(th, phi))) / m2
+        c = gam * self.eps * (1.0 - k * s) / e
+        cand = [th[i] + c * q[i] for i in range(n)]
+        j = self.p.proj_index
+        if self.p.lower <= cand[j] <= self.p.upper:
+            self.theta = cand
+            self.P = [[(P[i][jj] - k * q[i] * q[jj]) / e for jj in range(n)] for i in range(n)]
+            self.projected = False
+        else:
+            self._project(cand)
         return self.theta
 
 

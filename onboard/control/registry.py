@@ -54,4 +54,8 @@ def _load() -> None:
     if _loaded:
         return
     _loaded = True
-    import onboard.control.baseline  # noqa: F401
+    import onboard.control.baseline  # noqa: F401               # baseline 1 (benchmark 1)
+    import onboard.control.alqt  # noqa: F401                   # alqt 2
+    import onboard.control.adaptive_attitude  # noqa: F401      # ppb_indirect 3, ppb_direct 4, benchmark2 5, benchmark3 6
+    import onboard.control.alqc  # noqa: F401                   # alqc 7
+    import onboard.control.amc  # noqa: F401                    # amc 8
