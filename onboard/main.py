@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--daq", help="DAQ link URL (default udpout:127.0.0.1:4560+i)")
     ap.add_argument("--controller", default="baseline", help="controller (see --list-controllers)")
     ap.add_argument("--list-controllers", action="store_true")
+    ap.add_argument("--list-params", action="store_true", help="print every parameter and exit")
     ap.add_argument("--attitude-filter", choices=ATTITUDE_FILTERS, default="kalman")
     ap.add_argument("--port-offset", type=int, default=0)
     ap.add_argument("--no-gcs-links", action="store_true", help="no ground-station links (DAQ only)")
@@ -186,7 +187,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format=f"onboard[{args.sysid}]: %(levelname)s %(message)s", stream=sys.stderr)
     if args.list_controllers:
-        print("\n".join(registry.names()))
+        print("\n".join(f"{registry.CONTROLLERS[n][0]}  {n}" for n in registry.names()))
+        return 0
+    if args.list_params:
+        for name, value, doc in VehicleParameters(args.controller, args.attitude_filter).describe():
+            print(f"{name:<16} {value:<14} {doc}")
         return 0
     if not 1 <= args.sysid <= 250:
         log.error("--sysid must be in 1..250")

@@ -9,18 +9,19 @@ The set is fixed at start-up (ground stations cache parameter lists):
   (MAVSDK reads and sets the takeoff altitude through it), ``MPC_XY_CRUISE``,
   ``MPC_ACC_HOR``, ``MPC_Z_VEL_MAX_UP``, ``MPC_LAND_SPEED``, ``NAV_ACC_RAD``,
   ``COM_DISARM_PRFLT``, ``COM_OF_LOSS_T``.
-* Every controller's gains, ``<PREFIX>_<FIELD>`` (REAL32), from the fields of its
-  gains dataclass (tuples become ``_0``, ``_1``, ...). Setting a gain of the active
-  controller rebuilds it with the new gains (integrators restart).
+* Every controller's gains (REAL32), one per numeric field of its gains dataclass at
+  any depth, named ``<PREFIX>_<PATH>`` with units dropped and long paths abbreviated
+  to fit 16 characters (``onboard --list-params`` prints the mapping). Setting a gain
+  of the active controller rebuilds it with the new gains (integrators restart).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from typing import Any, Optional
 
 from onboard.control import registry
+from onboard.control.gains import gains_of, leaves
 from onboard.estimation.estimator import ATTITUDE_FILTERS
 from onboard.navigator import NavParams
 from protocol.params import REAL32, ParamRejected, ParamStore
@@ -40,21 +41,42 @@ NAV_PARAMS = {  # name: (NavParams field, min, max, description)
 }
 
 
-def gain_fields(ctrl: Any) -> dict[str, tuple[str, Optional[int]]]:
-    """Parameter-name suffix -> (gains field, tuple index) for a controller's gains dataclass."""
-    g = getattr(ctrl, "gains", None)
-    out: dict[str, tuple[str, Optional[int]]] = {}
-    if g is None or not dataclasses.is_dataclass(g):
+_UNIT_SUFFIXES = ("_rad_s_per_m", "_rad_per_m", "_radps", "_rad_s", "_mps2", "_mps", "_1ps", "_pwm",
+                  "_rad", "_m", "_s")
+
+
+def _compact(component: str) -> str:
+    for suf in _UNIT_SUFFIXES:
+        if component.endswith(suf) and len(component) > len(suf):
+            return component[: -len(suf)]
+    return component
+
+
+def param_name(prefix: str, path: str) -> str:
+    """A <= 16-character MAVLink parameter id for a controller gain, e.g. AQT_POS_KP."""
+    comps = [_compact(c).upper() for c in path.split(".")]
+    initials = ["".join(w[:1] for w in c.split("_")) for c in comps[:-1]]
+    for name in (f"{prefix}_{'_'.join(comps)}",                       # AQT_POS_KP
+                 f"{prefix}_{'_'.join(initials + comps[-1:])}",       # PBI_PL_RHO_INF
+                 f"{prefix}_{''.join(initials)}_{comps[-1]}"):        # PBI_AL_THETA0_0
+        if len(name) <= 16:
+            return name
+    return name[:16]
+
+
+def gain_params(ctrl: Any, prefix: str) -> dict[str, tuple[str, float]]:
+    """Parameter id -> (dotted gains path, default) for every numeric gain of ``ctrl``."""
+    g = gains_of(ctrl)
+    out: dict[str, tuple[str, float]] = {}
+    if g is None:
         return out
-    for f in dataclasses.fields(g):
-        v = getattr(g, f.name)
-        if isinstance(v, bool):
+    for path, v in leaves(g).items():
+        name = param_name(prefix, path)
+        if name in out:
+            log.warning("gain %s of %s collides with %s as parameter %s; not exposed",
+                        path, prefix, out[name][0], name)
             continue
-        if isinstance(v, (int, float)):
-            out[f.name.upper()] = (f.name, None)
-        elif isinstance(v, tuple) and all(isinstance(x, (int, float)) for x in v):
-            for k in range(len(v)):
-                out[f"{f.name.upper()}_{k}"] = (f.name, k)
+        out[name] = (path, float(v))
     return out
 
 
@@ -78,18 +100,15 @@ class VehicleParameters:
         s.add("COM_DISARM_PRFLT", REAL32, 10.0, 1.0, 120.0, "auto-disarm if no takeoff, s")
         s.add("COM_OF_LOSS_T", REAL32, 1.0, 0.1, 10.0, "offboard setpoint timeout, s")
         # gains of every controller, under its registry prefix
-        self._gain_params: dict[str, tuple[str, str, Optional[int]]] = {}
+        self._gain_params: dict[str, tuple[str, str]] = {}   # param id -> (controller, gains path)
         for cname in registry.names():
-            ctrl = registry.create(cname)
             prefix = registry.PREFIX.get(cname, cname[:3].upper())
-            for suffix, (field, k) in gain_fields(ctrl).items():
-                pname = f"{prefix}_{suffix}"[:16]
+            for pname, (path, default) in gain_params(registry.create(cname), prefix).items():
                 if pname in s:
                     log.warning("parameter %s of controller %s collides; not exposed", pname, cname)
                     continue
-                v = getattr(ctrl.gains, field)
-                s.add(pname, REAL32, float(v if k is None else v[k]), description=f"{cname} gain {field}")
-                self._gain_params[pname] = (cname, field, k)
+                s.add(pname, REAL32, default, description=f"{cname} gain {path}")
+                self._gain_params[pname] = (cname, path)
 
     # -- reading ------------------------------------------------------------------------
     def get(self, name: str):
@@ -102,22 +121,15 @@ class VehicleParameters:
         return self.nav
 
     def controller_gains(self, cname: Optional[str] = None) -> dict:
-        """The gains dict for ``registry.create(..., gains=...)`` from the parameters."""
+        """Dotted-path gain overrides for ``registry.create(..., gains=...)``: the values of
+        the parameters that differ from the controller's defaults."""
         cname = cname or self.controller
-        out: dict[str, Any] = {}
-        for pname, (c, field, k) in self._gain_params.items():
-            if c != cname:
-                continue
-            v = self.store[pname]
-            if k is None:
-                out[field] = v
-            else:
-                cur = list(out.get(field, ()))
-                while len(cur) <= k:
-                    cur.append(0.0)
-                cur[k] = v
-                out[field] = cur
-        return {f: tuple(v) if isinstance(v, list) else v for f, v in out.items()}
+        return {path: self.store[p] for p, (c, path) in self._gain_params.items()
+                if c == cname and self.store[p] != self.store.param(p).default}
+
+    def describe(self) -> list[tuple[str, str, str]]:
+        """(id, value, description) of every parameter, for ``onboard --list-params``."""
+        return [(p.name, repr(p.value), p.description) for p in self.store]
 
     # -- changing -------------------------------------------------------------------------
     def set_initial(self, name: str, text: str) -> None:

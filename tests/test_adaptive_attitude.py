@@ -173,7 +173,12 @@ def test_ppb_direct_tracks_and_keeps_theta3_in_bounds():
 def test_registration_and_overrides():
     assert {n: CONTROLLERS[n][0] for n in ("ppb_indirect", "ppb_direct", "benchmark2", "benchmark3")} == \
         {"ppb_indirect": 3, "ppb_direct": 4, "benchmark2": 5, "benchmark3": 6}
-    c = CONTROLLERS["benchmark2"][1](NOM, {"k1": 0.2, "att.k6": 4.0})
+    c = CONTROLLERS["benchmark2"][1](NOM, {"pos.k1": 0.2, "att.k6": 4.0})
     assert c.g.pos.k1 == 0.2 and c.g.att.k6 == 4.0 and c.name == "benchmark2"
     g = make_ch4_gains({"att.gamma": 0.3})
     assert g.att.gamma == 0.3 and g.pos.k2 == 0.4
+
+
+def test_unknown_gain_is_refused_by_name():
+    with pytest.raises(ValueError, match="k1"):
+        CONTROLLERS["benchmark2"][1](NOM, {"k1": 0.2})

@@ -47,7 +47,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.linalg as la
 
-from onboard.control.alqt import DtClock, angles_from_f1, apply_gains
+from onboard.control.alqt import DtClock, angles_from_f1
+from onboard.control.gains import with_overrides
 from onboard.control.backstepping import (PPB_ALTITUDE_472, PPB_LATERAL_STABLE, BacksteppingGains,
                                           BacksteppingPosition, PPBParams)
 from onboard.control.base import ControlCommand, Estimate, Reference
@@ -259,14 +260,8 @@ class Chapter4Controller:
 
 
 def make_ch4_gains(gains: dict | None) -> Chapter4Gains:
-    """Overrides: 'k1'..'k5', 'tilt_max_rad' (position); 'att.k6', 'att.gamma', ... (attitude)."""
-    g = Chapter4Gains()
-    if not gains:
-        return g
-    pos = {k: v for k, v in gains.items() if "." not in k}
-    att = {k[4:]: v for k, v in gains.items() if k.startswith("att.")}
-    top = {k: v for k, v in gains.items() if k in ("ppb_lateral", "ppb_altitude")}
-    return replace(g, pos=apply_gains(g.pos, pos), att=apply_gains(g.att, att), **top)
+    """Default chapter-4 gains with dotted-path overrides ('pos.k1', 'att.gamma', 'ppb_lateral.rho_inf_m')."""
+    return with_overrides(Chapter4Gains(), gains)
 
 
 def _mk(ppb: bool, adaptation: str, name: str):

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from onboard.control.gains import with_overrides
 from onboard.control.base import ControlCommand, Estimate, Reference
 from onboard.control.ls_identification import CH3_LS, LSParams, RateInertiaLS
 from onboard.control.pid import PID, yaw_law
@@ -226,15 +227,6 @@ class AltitudePID:
         return ff + u_pid, ff
 
 
-def apply_gains(obj, gains: dict | None, prefix: str = ""):
-    """Replace dataclass fields of ``obj`` from ``gains`` (keys: field names); returns new obj."""
-    if not gains:
-        return obj
-    names = {f.name for f in fields(obj)}
-    upd = {k[len(prefix):]: v for k, v in gains.items() if k.startswith(prefix) and k[len(prefix):] in names}
-    return replace(obj, **upd) if upd else obj
-
-
 class DtClock:
     """dt from successive sensor stamps: first call -> nominal; repeated stamp -> 0;
     negative or > 0.1 s (a restart or a gap) -> nominal, so integrators never see huge steps."""
@@ -364,18 +356,8 @@ class ALQTController:
 
 
 def make_gains(cls, gains: dict | None):
-    """Build a gains dataclass from overrides: top-level field names, or 'pos.x'/'alt.x'."""
-    g = cls()
-    if not gains:
-        return g
-    top = {k: v for k, v in gains.items() if "." not in k}
-    g = apply_gains(g, top)
-    for sub in ("pos", "alt"):
-        if hasattr(g, sub):
-            nested = {k.split(".", 1)[1]: v for k, v in gains.items() if k.startswith(sub + ".")}
-            if nested:
-                g = replace(g, **{sub: apply_gains(getattr(g, sub), nested)})
-    return g
+    """Default gains of ``cls`` with dotted-path overrides ('Q', 'pos.kp_rad_per_m', ...)."""
+    return with_overrides(cls(), gains)
 
 
 def _factory(params: QballParams = QballParams(), gains: dict | None = None) -> ALQTController:
