@@ -135,6 +135,20 @@ class Commander:
         self._note(f"mission started at item {self.nav.current}")
         return ACCEPTED, "mission started"
 
+    def reposition(self, est: Estimate, target: tuple[float, float, float], speed: Optional[float] = None,
+                   psi: Optional[float] = None) -> Result:
+        """DO_REPOSITION (MAVSDK's Action.goto_location): Hold mode, fly to ``target`` (ENU)."""
+        if not self.armed or self.nav.landed:
+            return DENIED, "reposition refused: not flying"
+        alt = target[2] - self.nav.home[2]
+        if not 0.2 <= alt <= self.params.max_takeoff_alt_m:
+            return DENIED, (f"reposition refused: altitude {alt:.2f} m over home outside "
+                            f"[0.2, {self.params.max_takeoff_alt_m:g}] m")
+        self.mode = FlightMode.AUTO_LOITER
+        self.nav.start_goto(est, target, speed, psi)
+        self._note(f"going to ({target[0]:.2f}, {target[1]:.2f}, {target[2]:.2f}) m")
+        return ACCEPTED, "repositioning"
+
     def hold(self, est: Estimate) -> Result:
         self.mode = FlightMode.AUTO_LOITER
         if self.armed and not self.nav.landed:

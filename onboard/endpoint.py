@@ -10,7 +10,8 @@ scheduled in *sensor* time, and dispatches what arrives:
 * SET_POSITION_TARGET_LOCAL_NED -> validated offboard setpoints;
 * TIMESYNC requests -> answered at once with the vehicle's time (the ground
   station's lockstep flush relies on this: a TIMESYNC answer proves every message
-  sent before it on that link has been processed).
+  sent before it on that link has been processed);
+* PING requests -> answered to the sender (as PX4 does; MAVSDK pings every 5 s).
 
 Every rejection is counted in ``rejected`` and logged with the reason; malformed or
 foreign-targeted messages change nothing.
@@ -48,6 +49,9 @@ DEFAULT_RATES_HZ = {
     M.MAVLINK_MSG_ID_VFR_HUD: 4.0,
     M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
 }
+
+PROTOCOL_VERSION_ID = 300   # not in every pymavlink common dialect
+INT32_MAX = 2**31 - 1
 
 SETPOINT_POS_MAX_M = 1000.0
 SETPOINT_VEL_MAX_MPS = 20.0
@@ -92,7 +96,8 @@ class GroundEndpoint:
             commander=self.commander, est=lambda: self.pipeline.est,
             home_alt_amsl=lambda: self.home.alt_m, takeoff_alt_rel=self.takeoff_alt_rel,
             message_factory=self.message_by_id, set_interval=self.set_interval,
-            set_speed=self._set_speed)
+            set_speed=self._set_speed,
+            home_geodetic=lambda: (self.home.lat_deg, self.home.lon_deg, self.home.alt_m))
 
     # -- outgoing -----------------------------------------------------------------------
     def broadcast(self, msg) -> None:
@@ -127,8 +132,10 @@ class GroundEndpoint:
         t_us = rec.frame.time_usec if rec is not None else 0
         if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return tm.autopilot_version(self.sysid)
-        if msg_id == M.MAVLINK_MSG_ID_PROTOCOL_VERSION:
-            return tm.protocol_version()
+        if msg_id == PROTOCOL_VERSION_ID:
+            # pymavlink's common dialect may lack PROTOCOL_VERSION (300); then it is
+            # "not available" (UNSUPPORTED), never an AttributeError that fails the command
+            return tm.protocol_version() if hasattr(M, "MAVLink_protocol_version_message") else None
         if msg_id == M.MAVLINK_MSG_ID_HOME_POSITION:
             return tm.home_position(self.home, t_us)
         if msg_id in DEFAULT_RATES_HZ:
@@ -211,6 +218,13 @@ class GroundEndpoint:
                 now_ns = max(1, (self.pipeline.last.time_usec * 1000) if self.pipeline.last else 0)
                 self.reply(peer, M.MAVLink_timesync_message(now_ns, msg.ts1))
             return
+        if mid == M.MAVLINK_MSG_ID_PING:
+            # a ping request (target 0/0) is answered to its sender, as PX4 does (MAVSDK
+            # pings every 5 s to measure link latency)
+            if msg.target_system == 0 and msg.target_component == 0:
+                self.reply(peer, M.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                        msg.get_srcComponent()))
+            return
         if not self._for_us(msg):
             self.stats.ignored += 1
             return
@@ -230,12 +244,16 @@ class GroundEndpoint:
         if getattr(msg, "target_component", 0) not in (0, self.compid):
             self.stats.ignored += 1
             return
+        frame = M.MAV_FRAME_GLOBAL  # COMMAND_LONG positions: lat/lon deg, alt AMSL
         if msg.get_msgId() == M.MAVLINK_MSG_ID_COMMAND_INT:
-            # x/y are scaled integers (degE7 for global frames); our commands use none of them
-            params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z]
+            # x/y are degE7 in the global frames (the only ones our commands take);
+            # INT32_MAX means "not set" (e.g. DO_REPOSITION: stay here), passed on as NaN
+            xy = [math.nan if v == INT32_MAX else v * 1e-7 for v in (msg.x, msg.y)]
+            params = [msg.param1, msg.param2, msg.param3, msg.param4, xy[0], xy[1], msg.z]
+            frame = msg.frame
         else:
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
-        out = handle_command(self.ctx, msg.command, params)
+        out = handle_command(self.ctx, msg.command, params, frame)
         if out.result != M.MAV_RESULT_ACCEPTED:
             self.stats.rejected += 1
             log.warning("vehicle %d: command %d rejected (%d): %s", self.sysid, msg.command,

@@ -123,6 +123,19 @@ class Navigator:
             self.hold_p = p
         self.task = "hold"
 
+    def start_goto(self, est: Estimate, target: Vec3, speed: Optional[float] = None,
+                   psi: Optional[float] = None) -> None:
+        """Fly to ``target`` and hold there (PX4's DO_REPOSITION, flown in Hold).
+
+        ``speed`` None: the current cruise speed; ``psi`` None: keep the heading."""
+        start = self._ref_pos(est)
+        if psi is not None:
+            self.psi_d = psi
+        v = speed if speed is not None else self._speed
+        self.segment = Segment.plan(start, target, est.t, v, self.params.accel_mps2)
+        self.hold_p = target
+        self.task = "hold"
+
     def start_mission(self, est: Estimate) -> None:
         if not self.mission:
             return
