@@ -336,6 +336,12 @@ def _group(v: float) -> Optional[str]:
     return _finite(v) or (None if v >= 0 and v == int(v) else f"group {v:g} is not a group id")
 
 
+def _or_unset(rule: Callable[[float], Optional[str]]) -> Callable[[float], Optional[str]]:
+    """``rule``, but NaN ("not set / disabled") passes: what MAVSDK sends for the unused
+    params of its takeoff and land items, and what PX4 accepts."""
+    return lambda v: None if math.isnan(v) else rule(v)
+
+
 @dataclass(frozen=True)
 class CommandSpec:
     """What a supported MAV_CMD needs: param rules and how it uses x/y/z."""
@@ -355,9 +361,9 @@ COMMANDS: dict[int, dict[int, CommandSpec]] = {
         C.MAV_CMD_NAV_LOITER_TIME: CommandSpec("NAV_LOITER_TIME", (_nonneg, ANY, _finite, _yaw)),
         C.MAV_CMD_NAV_RETURN_TO_LAUNCH: CommandSpec("NAV_RETURN_TO_LAUNCH", (ANY, ANY, ANY, ANY),
                                                     position=False),
-        C.MAV_CMD_NAV_LAND: CommandSpec("NAV_LAND", (_nonneg, _land_mode, ANY, _yaw),
+        C.MAV_CMD_NAV_LAND: CommandSpec("NAV_LAND", (_or_unset(_nonneg), _or_unset(_land_mode), ANY, _yaw),
                                         horizontal_optional=True, z_optional=True),
-        C.MAV_CMD_NAV_TAKEOFF: CommandSpec("NAV_TAKEOFF", (_pitch, ANY, _flags, _yaw),
+        C.MAV_CMD_NAV_TAKEOFF: CommandSpec("NAV_TAKEOFF", (_or_unset(_pitch), ANY, _or_unset(_flags), _yaw),
                                            horizontal_optional=True),
         C.MAV_CMD_NAV_DELAY: CommandSpec("NAV_DELAY", (_delay, ANY, ANY, ANY), position=False),
         C.MAV_CMD_DO_CHANGE_SPEED: CommandSpec("DO_CHANGE_SPEED",

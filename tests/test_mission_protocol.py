@@ -546,3 +546,18 @@ def test_check_item_never_raises_on_garbage():
         for mt in (MISSION, FENCE, RALLY):
             p = check_item(item, None, mt, HOME if rnd.random() < 0.5 else None)
             assert p is None or isinstance(p.result, int) and p.reason
+
+
+def test_mavsdk_takeoff_and_land_items_with_nan_params_are_accepted():
+    """MAVSDK's VehicleAction.TAKEOFF/LAND items leave pitch, flags, abort altitude and
+    precision-land mode as NaN ("not set"); PX4 accepts them, so must we."""
+    from protocol.mission import MissionItem, check_item
+    nan = float("nan")
+    from pymavlink.dialects.v20 import common as mavlink
+    F = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    home = (43.4723, -80.5449, 330.0)
+    to = MissionItem(0, F, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 1, nan, nan, nan, nan, 434723000, -805449000, 1.0)
+    ld = MissionItem(1, F, mavlink.MAV_CMD_NAV_LAND, 0, 1, nan, nan, nan, nan, 434723000, -805449000, 0.0)
+    assert check_item(to, 0, home=home) is None and check_item(ld, 1, home=home) is None
+    bad = MissionItem(0, F, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 1, 200.0, nan, nan, nan, 434723000, -805449000, 1.0)
+    assert check_item(bad, 0, home=home) is not None   # a pitch of 200 deg is still refused
