@@ -21,7 +21,7 @@ import logging
 from typing import Any, Optional
 
 from onboard.control import registry
-from onboard.control.gains import gains_of, leaves
+from onboard.control.gains import leaves
 from onboard.estimation.estimator import ATTITUDE_FILTERS
 from onboard.navigator import NavParams
 from protocol.params import REAL32, ParamRejected, ParamStore
@@ -64,12 +64,9 @@ def param_name(prefix: str, path: str) -> str:
     return name[:16]
 
 
-def gain_params(ctrl: Any, prefix: str) -> dict[str, tuple[str, float]]:
-    """Parameter id -> (dotted gains path, default) for every numeric gain of ``ctrl``."""
-    g = gains_of(ctrl)
+def gain_params(g: Any, prefix: str) -> dict[str, tuple[str, float]]:
+    """Parameter id -> (dotted gains path, default) for every numeric gain in dataclass ``g``."""
     out: dict[str, tuple[str, float]] = {}
-    if g is None:
-        return out
     for path, v in leaves(g).items():
         name = param_name(prefix, path)
         if name in out:
@@ -103,7 +100,7 @@ class VehicleParameters:
         self._gain_params: dict[str, tuple[str, str]] = {}   # param id -> (controller, gains path)
         for cname in registry.names():
             prefix = registry.PREFIX.get(cname, cname[:3].upper())
-            for pname, (path, default) in gain_params(registry.create(cname), prefix).items():
+            for pname, (path, default) in gain_params(registry.GAINS[cname](), prefix).items():
                 if pname in s:
                     log.warning("parameter %s of controller %s collides; not exposed", pname, cname)
                     continue

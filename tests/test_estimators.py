@@ -4,7 +4,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.signal import TransferFunction, freqresp
 
 from onboard.estimation.complementary import ComplementaryFilter, complementary_ss
 from onboard.estimation.imu_attitude import euler_rates, heading_from_mag, tilt_from_accel
@@ -53,6 +52,17 @@ def test_kalman_error_variance_matches_its_steady_state_theory():
     var = np.var(errs)
     assert abs(var - theory) < 0.1 * theory
     assert var < 2e-4  # and it does filter: below the raw accelerometer-angle variance R_K
+
+
+def test_bilinear_matches_scipy():
+    from scipy.signal import cont2discrete
+    from onboard.estimation.complementary import bilinear
+    A = np.array([[-0.2, 1.0], [-0.01, 0.0]])
+    B = np.array([[0.2, 1.0], [0.01, 0.0]])
+    C, D = np.array([[1.0, 0.0]]), np.zeros((1, 2))
+    ref = cont2discrete((A, B, C, D), 0.005, method="bilinear")[:4]
+    for x, y in zip(bilinear(A, B, C, D, 0.005), ref):
+        assert np.allclose(x, y, rtol=1e-13, atol=1e-15)
 
 
 def test_complementary_filters_are_complementary():

@@ -181,3 +181,13 @@ def test_identifier_update_without_adaptation_freezes_theta():
     for k in range(100):
         ls.update(0.1 * math.sin(k * H), 0.003, H, adapt=False)
     assert ls.theta == CH3_LS.theta0[0] and ls.ls.P == CH3_LS.P0
+
+
+def test_tf2ss_matches_scipy():
+    import numpy as np
+    import scipy.signal as sig
+    from onboard.control.ls_identification import tf2ss
+    for num, den in (([1.0], [1.0, 2.0]), ([1.0, 0.0], [1.0, 4.0, 4.0]), ([3.0, 1.0, 2.0], [2.0, 1.0, 5.0]),
+                     ([1.0, 0.0, 0.0], [1.0, 4.0, 4.0]), ([30.0], [1.0, 19.0, 124.0, 60.0])):
+        for x, y in zip(tf2ss(num, den), sig.tf2ss(num, den)):
+            assert np.allclose(x, y)

@@ -15,6 +15,7 @@ def test_every_gain_of_every_controller_is_a_parameter():
     assert len(names) == len(set(names)) and all(len(n) <= 16 for n in names)
     for cname in registry.names():
         g = gains_of(registry.create(cname))
+        assert type(g) is registry.GAINS[cname]
         exposed = {path for c, path in vp._gain_params.values() if c == cname}
         assert exposed == set(leaves(g)), cname
 

@@ -271,7 +271,7 @@ def _mk(ppb: bool, adaptation: str, name: str):
     return factory
 
 
-register("ppb_indirect", 3, _mk(True, "indirect", "ppb_indirect"))
-register("ppb_direct", 4, _mk(True, "direct", "ppb_direct"))
-register("benchmark2", 5, _mk(False, "none", "benchmark2"))
-register("benchmark3", 6, _mk(True, "none", "benchmark3"))
+register("ppb_indirect", 3, _mk(True, "indirect", "ppb_indirect"), Chapter4Gains)
+register("ppb_direct", 4, _mk(True, "direct", "ppb_direct"), Chapter4Gains)
+register("benchmark2", 5, _mk(False, "none", "benchmark2"), Chapter4Gains)
+register("benchmark3", 6, _mk(True, "none", "benchmark3"), Chapter4Gains)

@@ -258,4 +258,4 @@ def _factory(params: QballParams = QballParams(), gains: dict | None = None) -> 
     return ALQCController(params, make_ch5_gains(gains))
 
 
-register("alqc", 7, _factory)
+register("alqc", 7, _factory, Chapter5Gains)

@@ -364,4 +364,4 @@ def _factory(params: QballParams = QballParams(), gains: dict | None = None) -> 
     return ALQTController(params, make_gains(ALQTGains, gains))
 
 
-register("alqt", 2, _factory)
+register("alqt", 2, _factory, ALQTGains)

@@ -190,4 +190,4 @@ def _factory(params: QballParams = QballParams(), gains: dict | None = None) -> 
     return AMCController(params, make_ch5_gains(gains))
 
 
-register("amc", 8, _factory)
+register("amc", 8, _factory, Chapter5Gains)

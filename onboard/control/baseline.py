@@ -139,4 +139,4 @@ def _factory(params: QballParams = QballParams(), gains: dict | None = None) -> 
     return BaselineController(params, gains)
 
 
-register("baseline", 1, _factory)
+register("baseline", 1, _factory, BaselineGains)

@@ -49,12 +49,33 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as la
-import scipy.signal as sig
 
 
 # ---------------------------------------------------------------------------------------------
 # filters
 # ---------------------------------------------------------------------------------------------
+
+def tf2ss(num, den) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Controller canonical realisation of a proper num(s)/den(s), the same matrices as
+    scipy.signal.tf2ss (tested); written out because importing scipy.signal costs about
+    a second of process start-up."""
+    num = np.atleast_1d(np.asarray(num, float))
+    den = np.atleast_1d(np.asarray(den, float))
+    if den[0] == 0 or len(num) > len(den):
+        raise ValueError("improper or degenerate transfer function")
+    num, den = num / den[0], den / den[0]
+    n = len(den) - 1
+    num = np.concatenate([np.zeros(n + 1 - len(num)), num])
+    if n == 0:
+        return np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.array([[num[0]]])
+    A = np.zeros((n, n))
+    A[0, :] = -den[1:]
+    A[1:, :-1] = np.eye(n - 1)
+    B = np.zeros((n, 1))
+    B[0, 0] = 1.0
+    C = (num[1:] - num[0] * den[1:]).reshape(1, n)
+    return A, B, C, np.array([[num[0]]])
+
 
 class DiscreteFilter:
     """SISO LTI filter num(s)/den(s), discretised exactly for a ZOH or FOH input.
@@ -67,7 +88,7 @@ class DiscreteFilter:
     def __init__(self, num, den, h: float, hold: str = "zoh"):
         if hold not in ("zoh", "foh"):
             raise ValueError("hold must be 'zoh' or 'foh'")
-        A, B, C, D = sig.tf2ss(np.atleast_1d(num).astype(float), np.atleast_1d(den).astype(float))
+        A, B, C, D = tf2ss(num, den)
         self.n = A.shape[0]
         self._A, self._B = A, B
         self.C = [float(c) for c in C.ravel()]

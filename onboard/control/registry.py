@@ -1,8 +1,9 @@
 """Controller registry: ``onboard --controller NAME`` and the CTRL_TYPE parameter.
 
-Each entry maps a name to (CTRL_TYPE integer, factory). A factory takes the nominal
-vehicle parameters (sitl.qball.QballParams is the shared parameter record) and an
-optional dict of gain overrides, and returns a ``Controller``.
+Each entry maps a name to (CTRL_TYPE integer, factory); ``GAINS[name]`` is the class of
+its gains dataclass. A factory takes the nominal vehicle parameters
+(sitl.qball.QballParams is the shared parameter record) and an optional dict of
+dotted-path gain overrides (onboard/control/gains.py), and returns a ``Controller``.
 """
 
 from __future__ import annotations
@@ -13,16 +14,18 @@ from onboard.control.base import Controller
 
 Factory = Callable[..., Controller]
 CONTROLLERS: dict[str, tuple[int, Factory]] = {}
+GAINS: dict[str, type] = {}
 
 # parameter-name prefix of each controller's gains (onboard/parameters.py)
 PREFIX = {"baseline": "BL", "alqt": "AQT", "ppb_indirect": "PBI", "ppb_direct": "PBD",
           "benchmark2": "BM2", "benchmark3": "BM3", "alqc": "AQC", "amc": "AMC"}
 
 
-def register(name: str, ctrl_type: int, factory: Factory) -> None:
+def register(name: str, ctrl_type: int, factory: Factory, gains: type) -> None:
     if name in CONTROLLERS or any(t == ctrl_type for t, _ in CONTROLLERS.values()):
         raise ValueError(f"controller {name!r} / CTRL_TYPE {ctrl_type} registered twice")
     CONTROLLERS[name] = (ctrl_type, factory)
+    GAINS[name] = gains
 
 
 def names() -> list[str]:

@@ -8,13 +8,13 @@ varphi_hat = G_a(s) varphi_acc + G_g(s) varphi-dot with (Section 3.8.2)
 They are complementary: G_a(s) + s G_g(s) = 1, so for a true angle varphi (rate
 s varphi) the estimate passes varphi with unit gain at every frequency, taking the
 accelerometer below ~0.1 rad/s and the integrated gyro above.
-Discretised once with the bilinear (Tustin) transform at T_s.
+Discretised once with the bilinear (Tustin) transform at T_s (no scipy.signal: its import
+alone costs about a second of process start-up).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import cont2discrete
 
 
 def complementary_ss(ts: float = 0.005):
@@ -25,8 +25,16 @@ def complementary_ss(ts: float = 0.005):
                   [0.01, 0.0]])    # s^0 coefficients
     C = np.array([[1.0, 0.0]])
     D = np.zeros((1, 2))
-    Ad, Bd, Cd, Dd, _ = cont2discrete((A, B, C, D), ts, method="bilinear")
-    return Ad, Bd, Cd, Dd
+    return bilinear(A, B, C, D, ts)
+
+
+def bilinear(A, B, C, D, ts: float):
+    """Tustin discretisation, s = (2/T)(z-1)/(z+1), in the state-space form scipy.signal
+    uses (so the two agree exactly; tested): with M = (I - A T/2)^-1,
+    Ad = M (I + A T/2), Bd = M B T, Cd = C M, Dd = D + C M B T/2."""
+    n = A.shape[0]
+    M = np.linalg.inv(np.eye(n) - 0.5 * ts * A)
+    return M @ (np.eye(n) + 0.5 * ts * A), M @ B * ts, C @ M, D + C @ M @ B * (0.5 * ts)
 
 
 class ComplementaryFilter:
