@@ -29,7 +29,7 @@ from onboard.parameters import VehicleParameters
 from onboard.recorder import FlightRecorder
 from onboard.telemetry import TELEMETRY_FAST_CODEC, Home
 from onboard.vehicle import VehiclePipeline
-from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, encode_actuator
+from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, decode_sensor_datagram, encode_actuator
 from protocol.links import LinkURLError, open_link
 from protocol.mission import MISSION, MissionServer
 from protocol.params import ParamServer
@@ -159,12 +159,24 @@ class OnboardProcess:
             self.recorder.close()
         return 0
 
+    def _frames(self):
+        """Sensor frames from the DAQ link: whole-frame datagrams take the fast path,
+        anything else (serial byte streams, other messages) the generic parser."""
+        link = self.daq
+        for data, peer in link.recv_raw():
+            f = decode_sensor_datagram(data) if link.parser_idle(peer) else None
+            if f is not None:
+                link.stats.frames_in += 3
+                yield f
+                continue
+            for msg in link.parse(data, peer):
+                f = self.assembler.add(msg)
+                if f is not None:
+                    yield f
+
     def _on_daq(self) -> bool:
         got = False
-        for msg, _peer in self.daq.recv():
-            frame = self.assembler.add(msg)
-            if frame is None:
-                continue
+        for frame in self._frames():
             before = self.pipeline.last
             out = self.pipeline.on_frame(frame)
             if out is None:

@@ -22,13 +22,14 @@ protocol.frames).
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from typing import Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol import frames
-from protocol.fastcodec import FastCodec
+from protocol.fastcodec import FastCodec, _crc
 
 HIL_SENSOR_FIELDS = 0x1FFF  # acc, gyro, mag (9 bits) + pressures, alt, temperature
 SONAR_QUALITY_VALID = 100
@@ -147,6 +148,95 @@ def decode_actuator(msg) -> Optional[ActuatorFrame]:
     return ActuatorFrame(int(msg.time_usec), pwm, bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
 
 
+def _mocap(x: float, y: float, z: float, q) -> Optional[tuple]:
+    """ATT_POS_MOCAP fields -> (position ENU, Euler angles), or None if unusable."""
+    if not _finite(x, y, z, *q) or q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] < 0.5:
+        return None
+    return frames.ned_to_enu((x, y, z)), frames.euler_from_ned(*frames.euler_from_quat(q))
+
+
+def _sonar(cm: int, lo: int, hi: int, quality: int) -> tuple[float, bool]:
+    return cm * 0.01, quality != SONAR_QUALITY_INVALID and lo <= cm <= hi
+
+
+_HEAD = struct.Struct("<BBBBBBBHB")
+_P_DIST = struct.Struct("<IHHHBBBBff4fB")
+_P_MOCAP = struct.Struct("<Q4ffff21f")
+_P_HIL = struct.Struct("<QfffffffffffffIB")
+_P_ACT = struct.Struct("<QQ16fB")
+_CRC_EXTRA = {mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: bytes((mavlink.MAVLink_distance_sensor_message.crc_extra,)),
+              mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP: bytes((mavlink.MAVLink_att_pos_mocap_message.crc_extra,)),
+              mavlink.MAVLINK_MSG_ID_HIL_SENSOR: bytes((mavlink.MAVLink_hil_sensor_message.crc_extra,)),
+              mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+                  bytes((mavlink.MAVLink_hil_actuator_controls_message.crc_extra,))}
+
+
+def _payload(buf: bytes, pos: int, msgid: int, size: int) -> Optional[tuple[bytes, int, int]]:
+    """(zero-padded payload, next position, source system) of a plain MAVLink 2 frame with
+    id ``msgid`` at ``pos``, or None."""
+    if len(buf) - pos < 12 or buf[pos] != 0xFD or buf[pos + 2] != 0:
+        return None
+    mlen = buf[pos + 1]
+    if mlen > size or (buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16)) != msgid:
+        return None
+    end = pos + 12 + mlen
+    if end > len(buf):
+        return None
+    if _crc(_CRC_EXTRA[msgid], _crc(buf[pos + 1:end - 2], 0xFFFF)) != buf[end - 2] | (buf[end - 1] << 8):
+        return None
+    pl = buf[pos + 10:end - 2]
+    return (pl + bytes(size - mlen) if mlen < size else pl), end, buf[pos + 5]
+
+
+def decode_sensor_datagram(buf: bytes, sysid: Optional[int] = None) -> Optional[SensorFrame]:
+    """The 200 Hz fast path: a buffer holding exactly one sensor frame as sent by
+    ``encode_sensor_frame`` (DISTANCE_SENSOR, optional ATT_POS_MOCAP, HIL_SENSOR) ->
+    SensorFrame, with the checks of SensorFrameAssembler. None for anything else --
+    the caller then parses the bytes generically."""
+    r = _payload(buf, 0, mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, _P_DIST.size)
+    if r is None:
+        return None
+    dist, pos, src = r
+    if sysid is not None and src != sysid:
+        return None
+    d = _P_DIST.unpack(dist)
+    mocap = None
+    r = _payload(buf, pos, mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP, _P_MOCAP.size)
+    if r is not None:
+        m = _P_MOCAP.unpack(r[0])
+        pos = r[1]
+        mocap = (m[0], _mocap(m[5], m[6], m[7], m[1:5]))
+    r = _payload(buf, pos, mavlink.MAVLINK_MSG_ID_HIL_SENSOR, _P_HIL.size)
+    if r is None or r[1] != len(buf):
+        return None
+    h = _P_HIL.unpack(r[0])
+    if not _finite(*h[1:10]):
+        return None
+    t = h[0]
+    a, g, mg = h[1:4], h[4:7], h[7:10]
+    f = SensorFrame(time_usec=t, accel=(a[0], -a[1], -a[2]), gyro=(g[0], -g[1], -g[2]),
+                    mag=(mg[0], -mg[1], -mg[2]))
+    if d[0] == t // 1000:
+        f.sonar_m, f.sonar_valid = _sonar(d[3], d[1], d[2], d[14])
+    if mocap is not None and mocap[0] == t and mocap[1] is not None:
+        f.mocap_p, f.mocap_euler = mocap[1]
+        f.mocap_valid = True
+    return f
+
+
+def decode_actuator_datagram(buf: bytes) -> Optional[tuple[int, ActuatorFrame]]:
+    """Fast path for one HIL_ACTUATOR_CONTROLS datagram: (source system, ActuatorFrame), or
+    None if the buffer is anything else (or carries non-finite PWM)."""
+    r = _payload(buf, 0, mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, _P_ACT.size)
+    if r is None or r[1] != len(buf):
+        return None
+    v = _P_ACT.unpack(r[0])
+    pwm = v[2:6]
+    if not _finite(*pwm):
+        return None
+    return r[2], ActuatorFrame(v[0], pwm, bool(v[18] & mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
+
+
 def _finite(*xs: float) -> bool:
     """All finite (a sum that overflows counts as not finite: such values are absurd anyway)."""
     return math.isfinite(sum(xs))
@@ -168,17 +258,15 @@ class SensorFrameAssembler:
     def add(self, msg) -> Optional[SensorFrame]:
         mid = msg.get_msgId()
         if mid == mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR:
-            self._sonar = (msg.time_boot_ms, msg.current_distance * 0.01,
-                           msg.signal_quality != SONAR_QUALITY_INVALID
-                           and msg.min_distance <= msg.current_distance <= msg.max_distance)
+            self._sonar = (msg.time_boot_ms,) + _sonar(msg.current_distance, msg.min_distance,
+                                                        msg.max_distance, msg.signal_quality)
         elif mid == mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP:
-            q = msg.q
-            if not _finite(msg.x, msg.y, msg.z, *q) or sum(c * c for c in q) < 0.5:
+            m = _mocap(msg.x, msg.y, msg.z, msg.q)
+            if m is None:
                 self.rejected += 1
                 self._mocap = None
                 return None
-            euler = frames.euler_from_ned(*frames.euler_from_quat(q))
-            self._mocap = (msg.time_usec, frames.ned_to_enu((msg.x, msg.y, msg.z)), euler)
+            self._mocap = (msg.time_usec,) + m
         elif mid == mavlink.MAVLINK_MSG_ID_HIL_SENSOR:
             vals = (msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro,
                     msg.xmag, msg.ymag, msg.zmag)

@@ -124,6 +124,27 @@ class Link:
         self.stats.frames_in += len(good)
         return good
 
+    def recv_raw(self) -> list[tuple[bytes, Peer]]:  # pragma: no cover
+        """Drain the transport: [(bytes, peer), ...], peers learned, tap fed; no parsing."""
+        raise NotImplementedError
+
+    def recv(self) -> list[tuple[object, Peer]]:
+        """Drain the transport; return [(message, peer), ...] of well-formed messages."""
+        out = []
+        for data, peer in self.recv_raw():
+            out.extend((m, peer) for m in self._parse(data, peer))
+        return out
+
+    def parse(self, data: bytes, peer: Peer) -> list:
+        """Parse bytes received from ``peer`` (for callers that use ``recv_raw``)."""
+        return self._parse(data, peer)
+
+    def parser_idle(self, peer: Peer) -> bool:
+        """True if no partial frame from ``peer`` is buffered (a datagram may be decoded
+        on its own by a special-purpose fast path)."""
+        p = self._parsers.get(peer)
+        return p is None or len(p.buf) == p.buf_index
+
     def close(self) -> None:  # pragma: no cover
         raise NotImplementedError
 
@@ -175,8 +196,7 @@ class UdpLink(Link):
             if self.tap is not None:
                 self.tap("out", buf, p)
 
-    def recv(self) -> list[tuple[object, Peer]]:
-        """Drain the socket; return [(message, peer), ...] of well-formed messages."""
+    def recv_raw(self) -> list[tuple[bytes, Peer]]:
         out = []
         while True:
             try:
@@ -200,7 +220,7 @@ class UdpLink(Link):
                             break
             if self.tap is not None:
                 self.tap("in", data, peer)
-            out.extend((m, peer) for m in self._parse(data, peer))
+            out.append((data, peer))
         return out
 
     def close(self) -> None:
@@ -255,7 +275,7 @@ class SerialLink(Link):
         if self.tap is not None:
             self.tap("out", buf, self.peer)
 
-    def recv(self) -> list[tuple[object, Peer]]:
+    def recv_raw(self) -> list[tuple[bytes, Peer]]:
         out = []
         while True:
             try:
@@ -270,7 +290,7 @@ class SerialLink(Link):
                 break
             if self.tap is not None:
                 self.tap("in", data, self.peer)
-            out.extend((m, self.peer) for m in self._parse(data, self.peer))
+            out.append((data, self.peer))
         return out
 
     def close(self) -> None:

@@ -37,7 +37,7 @@ from typing import Optional
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol import frames
-from protocol.daq import decode_actuator, encode_sensor_frame
+from protocol.daq import decode_actuator, decode_actuator_datagram, encode_sensor_frame
 from protocol.flightlog import FlightLogWriter
 from protocol.links import Link
 from sitl.qball import N_STATES, QballPlant
@@ -143,23 +143,33 @@ class SitlHost:
                 self._on_clock()
 
     def _on_daq(self, v: SimVehicle) -> None:
-        for msg, peer in v.link.recv():
-            if msg.get_srcSystem() != v.sysid:
-                v.rejected += 1  # not this DAQ's vehicle: never let it steer the plant
+        link = v.link
+        for data, peer in link.recv_raw():
+            fast = decode_actuator_datagram(data) if link.parser_idle(peer) else None
+            if fast is not None and fast[0] == v.sysid and peer in link.peers:
+                self._answer(v, fast[1])
                 continue
-            if peer not in v.link.peers:
-                # the vehicle's (latest) address; a restarted onboard process takes over
-                log.info("vehicle %d on the DAQ link from %s", v.sysid, peer)
-                v.link.peers[:] = [peer]
-            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
-                a = decode_actuator(msg)
-                if a is None:
-                    v.rejected += 1
-                    log.warning("vehicle %d: rejected HIL_ACTUATOR_CONTROLS with non-finite PWM", v.sysid)
+            for msg in link.parse(data, peer):
+                if msg.get_srcSystem() != v.sysid:
+                    v.rejected += 1  # not this DAQ's vehicle: never let it steer the plant
                     continue
-                if self.lockstep and a.time_usec != self.t_usec:
-                    continue  # an answer to an earlier frame (a resend): already applied
-                v.pwm, v.armed, v.answered_usec = a.pwm, a.armed, a.time_usec
+                if peer not in link.peers:
+                    # the vehicle's (latest) address; a restarted onboard process takes over
+                    log.info("vehicle %d on the DAQ link from %s", v.sysid, peer)
+                    link.peers[:] = [peer]
+                if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+                    a = decode_actuator(msg)
+                    if a is None:
+                        v.rejected += 1
+                        log.warning("vehicle %d: rejected HIL_ACTUATOR_CONTROLS with non-finite PWM",
+                                    v.sysid)
+                        continue
+                    self._answer(v, a)
+
+    def _answer(self, v: SimVehicle, a) -> None:
+        if self.lockstep and a.time_usec != self.t_usec:
+            return  # an answer to an earlier frame (a resend): already applied
+        v.pwm, v.armed, v.answered_usec = a.pwm, a.armed, a.time_usec
 
     def _on_clock(self) -> None:
         for msg, peer in self.clock.recv():

@@ -2,6 +2,8 @@
 
 import math
 
+import numpy as np
+
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol.daq import (DAQ_FAST_CODEC, ActuatorFrame, SensorFrame, SensorFrameAssembler,
@@ -102,3 +104,28 @@ def test_fast_path_is_taken_for_messages_with_an_id_field():
         for lay, orig in saved.items():
             lay.payload = orig
     assert calls.count("HIL_SENSOR") == 1 and calls.count("DISTANCE_SENSOR") == 1
+
+
+def test_datagram_fast_paths_agree_with_the_generic_parser():
+    from protocol.daq import decode_actuator_datagram, decode_sensor_datagram
+    f = sample_frame()
+    for valid in (True, False):
+        f.mocap_valid = f.sonar_valid = valid
+        buf = encode_sensor_frame(new_codec(2, 200), f)
+        fast = decode_sensor_datagram(buf, sysid=2)
+        asm = SensorFrameAssembler()
+        slow = [asm.add(m) for m in new_codec(1, 1).parse_buffer(buf)][-1]
+        assert fast == slow
+        assert decode_sensor_datagram(buf, sysid=3) is None          # another vehicle's frame
+        bad = bytearray(buf)
+        bad[-5] ^= 0x10
+        assert decode_sensor_datagram(bytes(bad)) is None            # bad CRC
+        assert decode_sensor_datagram(buf[:-1]) is None              # truncated
+        assert decode_sensor_datagram(buf + buf[:3]) is None         # trailing bytes
+    for act in ACTS:
+        buf = encode_actuator(new_codec(5, 1), act)
+        src, got = decode_actuator_datagram(buf)
+        f32 = tuple(float(np.float32(x)) for x in act.pwm)   # PWM travels as float32
+        assert src == 5 and got == ActuatorFrame(act.time_usec, f32, act.armed)
+    nan = encode_actuator(new_codec(5, 1), ActuatorFrame(0, (math.nan, 0.0, 0.0, 0.0), True))
+    assert decode_actuator_datagram(nan) is None
