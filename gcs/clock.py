@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from protocol import frames
 from protocol.links import UdpLink
 from protocol.ports import PortPlan
+from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 
 M = mavlink
 
@@ -48,6 +49,7 @@ class Tick:
 class ClockClient:
     def __init__(self, ports: PortPlan = PortPlan(), source_system: int = 254):
         self.link = UdpLink(default_peer=(ports.host, ports.clock), learn_peers=False,
+                            only_default_peer=True, fast=TELEMETRY_FAST_CODEC,
                             source_system=source_system, source_component=mavlink.MAV_COMP_ID_MISSIONPLANNER)
         self._sel = selectors.DefaultSelector()
         self._sel.register(self.link.fileno(), selectors.EVENT_READ)

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from protocol import frames
 from protocol.client import Connection
+from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 from protocol.links import UdpLink
 from protocol.modes import FlightMode
 from protocol.ports import PortPlan
@@ -94,7 +95,9 @@ class VehicleSession:
     def __init__(self, index: int, ports: PortPlan = PortPlan(), source_system: int = 255):
         self.index = index
         self.sysid = ports.sysid(index)
-        link = UdpLink(default_peer=(ports.host, ports.gcs_local(index)), learn_peers=False)
+        # telemetry decoded on the fast path: the lockstep barrier waits for this process
+        link = UdpLink(default_peer=(ports.host, ports.gcs_local(index)), learn_peers=False,
+                       only_default_peer=True, fast=TELEMETRY_FAST_CODEC)
         self.conn = Connection(link, self.sysid, source_system=source_system)
         self.view = VehicleView(self.sysid)
 

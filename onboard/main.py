@@ -27,13 +27,14 @@ from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, Stat
 from onboard.navigator import NavParams, Navigator
 from onboard.parameters import VehicleParameters
 from onboard.recorder import FlightRecorder
-from onboard.telemetry import TELEMETRY_FAST_CODEC, Home
+from onboard.telemetry import Home
 from onboard.vehicle import VehiclePipeline
 from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, decode_sensor_datagram, encode_actuator
 from protocol.links import LinkURLError, open_link
 from protocol.mission import MISSION, MissionServer
 from protocol.params import ParamServer
 from protocol.ports import PortPlan
+from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 from pymavlink.dialects.v20 import common as mavlink
 from sitl.qball import QballParams
 

@@ -14,25 +14,12 @@ from pymavlink.dialects.v20 import common as mavlink
 from onboard.commander import Commander
 from onboard.vehicle import FrameRecord
 from protocol import frames
-from protocol.fastcodec import FastCodec
 from protocol.modes import FlightMode
 
 VERSION = (0, 1, 0)
 FLIGHT_SW_VERSION = (VERSION[0] << 24) | (VERSION[1] << 16) | (VERSION[2] << 8) | 0xFF  # PX4 style
 
-TELEMETRY_FAST_CODEC = FastCodec([
-    mavlink.MAVLink_heartbeat_message,
-    mavlink.MAVLink_attitude_message,
-    mavlink.MAVLink_local_position_ned_message,
-    mavlink.MAVLink_global_position_int_message,
-    mavlink.MAVLink_position_target_local_ned_message,
-    mavlink.MAVLink_timesync_message,
-    mavlink.MAVLink_vfr_hud_message,
-    mavlink.MAVLink_extended_sys_state_message,
-    mavlink.MAVLink_sys_status_message,
-    mavlink.MAVLink_mission_current_message,
-    mavlink.MAVLink_set_position_target_local_ned_message,
-])
+
 
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT

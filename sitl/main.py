@@ -17,6 +17,7 @@ from protocol.daq import DAQ_FAST_CODEC
 from protocol.flightlog import FlightLogWriter
 from protocol.links import LinkURLError, open_link
 from protocol.ports import PortPlan
+from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 from sitl.config import ConfigError, load_world
 from sitl.host import TRUTH_COLUMNS, LockstepTimeout, SimVehicle, SitlHost
 from sitl.qball import QballPlant
@@ -87,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
             vehicles.append(SimVehicle(i, link, SensorSuite(world.sensors, args.seed, i)))
         clock = None
         if args.clock or args.wait_clock:
-            clock = open_link(f"udpin:{ports.host}:{ports.clock}", source_system=SITL_SYSID)
+            clock = open_link(f"udpin:{ports.host}:{ports.clock}", source_system=SITL_SYSID,
+                              fast=TELEMETRY_FAST_CODEC)
     except LinkURLError as exc:
         log.error("%s", exc)
         return 2
