@@ -189,7 +189,11 @@ class Commander:
 
     def offboard_setpoint(self, est: Estimate, ref: Reference) -> None:
         self.offboard_t = est.t
-        self.nav.set_offboard(ref)
+        self.nav.set_offboard(ref, est.t)
+
+    def offboard_attitude(self, est: Estimate, euler: tuple[float, float, float]) -> None:
+        self.offboard_t = est.t
+        self.nav.set_offboard_attitude(euler, est.t)
 
     # -- per frame ---------------------------------------------------------------------------
     def on_frame(self, est: Estimate, nav_events: list[tuple[str, int]]) -> None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -92,6 +93,7 @@ class GroundEndpoint:
         self.last_gcs_heartbeat_t: Optional[float] = None
         self.daq_ok = False
         self._last_mission_current: Optional[tuple] = None
+        self._reject_log: dict[str, tuple[float, int]] = {}
         self.ctx = CommandContext(
             commander=self.commander, est=lambda: self.pipeline.est,
             home_alt_amsl=lambda: self.home.alt_m, takeoff_alt_rel=self.takeoff_alt_rel,
@@ -232,6 +234,8 @@ class GroundEndpoint:
             self._on_command(peer, msg)
         elif mid == M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             self._on_setpoint(msg)
+        elif mid == M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            self._on_attitude_target(msg)
         elif self.mission_server is not None and self.mission_server.handle(msg, peer):
             return
         elif self.param_server is not None and self.param_server.handle(msg, peer):
@@ -266,14 +270,32 @@ class GroundEndpoint:
             if r is not None:
                 self.reply(peer, r)
 
+    def _reject(self, what: str, reason: str) -> None:
+        """Count and log a refused message; a stream of them is logged once per second."""
+        self.stats.rejected += 1
+        now = time.monotonic()
+        last, n = self._reject_log.get(what, (0.0, 0))
+        if now - last >= 1.0:
+            more = f" (and {n} more in the last second)" if n else ""
+            log.warning("vehicle %d: %s rejected: %s%s", self.sysid, what, reason, more)
+            self._reject_log[what] = (now, 0)
+        else:
+            self._reject_log[what] = (last, n + 1)
+
     def _on_setpoint(self, msg) -> None:
         reason = setpoint_problem(msg)
         if reason is not None:
-            self.stats.rejected += 1
-            log.warning("vehicle %d: SET_POSITION_TARGET_LOCAL_NED rejected: %s", self.sysid, reason)
-            return
+            return self._reject("SET_POSITION_TARGET_LOCAL_NED", reason)
         self.stats.setpoints += 1
         self.commander.offboard_setpoint(self.pipeline.est, setpoint_reference(msg, self.pipeline.nav.psi_d))
+
+    def _on_attitude_target(self, msg) -> None:
+        reason = attitude_target_problem(msg)
+        if reason is not None:
+            return self._reject("SET_ATTITUDE_TARGET", reason)
+        self.stats.setpoints += 1
+        euler = frames.euler_from_ned(*frames.euler_from_quat(msg.q))
+        self.commander.offboard_attitude(self.pipeline.est, euler)
 
 
 IGN_POS = 0b111
@@ -306,6 +328,27 @@ def setpoint_problem(msg) -> Optional[str]:
             return f"{name}={v:g} outside +-{lim:g}"
     if msg.z > 1.0:
         return f"z={msg.z:g} m is below the floor (NED z positive down)"
+    return None
+
+
+ATT_IGNORE_ATTITUDE = 1 << 7
+MAX_TILT_TARGET_RAD = 0.6
+
+
+def attitude_target_problem(msg) -> Optional[str]:
+    """Why a SET_ATTITUDE_TARGET cannot be flown, or None. Only the attitude is used
+    (roll/pitch tracked by the attitude loop, altitude held); rates and thrust are ignored."""
+    if msg.type_mask & ATT_IGNORE_ATTITUDE:
+        return "attitude must be given (type_mask ignores it)"
+    q = msg.q
+    if not all(math.isfinite(c) for c in q):
+        return "quaternion is not finite"
+    n = math.sqrt(sum(c * c for c in q))
+    if abs(n - 1.0) > 0.05:
+        return f"quaternion norm {n:.3f} is not 1"
+    roll, pitch, _ = frames.euler_from_quat(q)
+    if max(abs(roll), abs(pitch)) > MAX_TILT_TARGET_RAD:
+        return f"tilt of {math.degrees(max(abs(roll), abs(pitch))):.0f} deg exceeds {math.degrees(MAX_TILT_TARGET_RAD):.0f} deg"
     return None
 
 

@@ -78,6 +78,7 @@ class Navigator:
         self._then_land = False
         self._speed = self.params.cruise_mps
         self.offboard: Optional[Reference] = None
+        self.offboard_t = 0.0
         self.landed = True
 
     # -- mission management --------------------------------------------------------
@@ -174,8 +175,16 @@ class Navigator:
         self.start_land(est, at=(self.home[0], self.home[1], start[2]))
         self.task = "rtl"
 
-    def set_offboard(self, ref: Reference) -> None:
+    def set_offboard(self, ref: Reference, t: float) -> None:
+        """A new offboard setpoint, received at sensor time ``t``."""
         self.offboard = ref
+        self.offboard_t = t
+
+    def set_offboard_attitude(self, euler: Vec3, t: float) -> None:
+        """An attitude target: roll/pitch/yaw tracked by the attitude loop while the
+        position reference (altitude hold) stays where it is."""
+        p = self.offboard.p if self.offboard is not None else self.hold_p
+        self.set_offboard(Reference(p=p, euler=euler, psi=euler[2]), t)
 
     def start_offboard(self) -> None:
         self.task = "offboard"
@@ -185,9 +194,7 @@ class Navigator:
         t = est.t
         task = self.task
         if task == "offboard" and self.offboard is not None:
-            self.hold_p = self.offboard.p
-            self.segment = None
-            return self.offboard
+            return self._offboard_reference(t)
         if task in ("land", "rtl"):
             return self._land_step(est)
         if task == "mission":
@@ -202,6 +209,23 @@ class Navigator:
                     self.task = "hold"
                     self.events.append(("takeoff_done", -1))
         return self._sample(t)
+
+    OFFBOARD_EXTRAPOLATION_S = 0.2
+
+    def _offboard_reference(self, t: float) -> Reference:
+        """The last setpoint, carried forward with its own velocity and acceleration
+        between updates (at most 0.2 s), so a 20-50 Hz setpoint stream gives the 200 Hz
+        loop a smooth reference rather than steps."""
+        r = self.offboard
+        self.segment = None
+        tau = min(max(t - self.offboard_t, 0.0), self.OFFBOARD_EXTRAPOLATION_S)
+        if tau == 0.0 or (not any(r.v) and not any(r.a)):
+            self.hold_p = r.p
+            return r
+        p = tuple(pi + vi * tau + 0.5 * ai * tau * tau for pi, vi, ai in zip(r.p, r.v, r.a))
+        v = tuple(vi + ai * tau for vi, ai in zip(r.v, r.a))
+        self.hold_p = p
+        return Reference(p=p, v=v, a=r.a, psi=r.psi, euler=r.euler)
 
     def _sample(self, t: float) -> Reference:
         if self.segment is None:
