@@ -2,6 +2,7 @@
 
     gcs demo                                   fly the default mission headless, summarise
     gcs fly [MISSION] [--seed S] [--json]      the same with your mission / options
+    gcs run SCENARIO.toml [--json] [--seed S]  a thesis experiment (scenarios/), figures + claims
     gcs swarm launch --vehicles N [--lockstep | --realtime] [--seed S]
     gcs swarm stop | gcs swarm status
     gcs mission upload FILE --vehicle I        (.plan or plain waypoint list)
@@ -115,6 +116,28 @@ def cmd_fly(args) -> int:
               f"(x{out['real_time_factor']:.1f} real time), seed {out['seed']}")
         print(f"  flight logs: {', '.join(out['flight_logs'])}")
     return 0 if out["landed"] and out["waypoints_reached"] == out["waypoints_total"] else 1
+
+
+def cmd_run(args) -> int:
+    from gcs.scenario import ScenarioError, load_scenario, run_scenario
+    try:
+        scn = load_scenario(args.file)
+    except ScenarioError as exc:
+        raise CliError(str(exc)) from None
+    out = run_scenario(scn, out_dir=args.out_dir, seed=args.seed, port_offset=args.port_offset)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"scenario {out['scenario']} ({scn.description}): {'PASSED' if out['passed'] else 'NOT PASSED'}")
+        for name, err in out["failed_cases"].items():
+            print(f"  case {name} failed: {err}")
+        for claim, ok in out["claims"].items():
+            print(f"  {'holds ' if ok else 'FAILS '} {claim}")
+        for k, v in out["metrics"].items():
+            print(f"  {k:<40} {v}")
+        print(f"  figures: {', '.join(out['figures']) or 'none'}")
+        print(f"  output: {out['out_dir']} ({out['wall_time_s']:.1f} s wall)")
+    return 0 if out["passed"] else 1
 
 
 # --- swarm --------------------------------------------------------------------------------------
@@ -305,6 +328,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=cmd_fly)
         if name == "demo":
             p.set_defaults(mission=None, json=False, serial=False)
+
+    p = common(sub.add_parser("run", help="run a thesis scenario (scenarios/*.toml) in lockstep"), vehicle=False)
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("-o", "--out-dir", help="where logs and figures go (default: a new temp dir)")
+    p.set_defaults(func=cmd_run)
 
     sw = sub.add_parser("swarm", help="SITL swarm processes").add_subparsers(dest="swarm_cmd", required=True)
     p = sim(common(sw.add_parser("launch", help="start sitl and onboard processes"), vehicle=False))

@@ -26,7 +26,7 @@ from onboard.mission_items import nav_items
 from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, StateEstimator
 from onboard.navigator import NavParams, Navigator
 from onboard.parameters import VehicleParameters
-from onboard.recorder import FlightRecorder
+from onboard.recorder import FlightRecorder, controller_terms
 from onboard.telemetry import Home
 from onboard.vehicle import VehiclePipeline
 from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, decode_sensor_datagram, encode_actuator
@@ -94,7 +94,8 @@ class OnboardProcess:
         self.endpoint.param_server = ParamServer(self.vparams.store, send, self.sysid)
         self.recorder = FlightRecorder(args.log, {"sysid": self.sysid, "controller": args.controller,
                                                   "attitude_filter": args.attitude_filter,
-                                                  "params": self.vparams.snapshot()}) if args.log else None
+                                                  "params": self.vparams.snapshot()},
+                                       controller_terms(self.pipeline.controller)) if args.log else None
         self._stop = False
 
     def _build_pipeline(self) -> VehiclePipeline:

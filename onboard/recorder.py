@@ -3,15 +3,18 @@
 Columns: the frame's sensor inputs, the estimate, the reference, the controller's
 output u and its logged terms (feedback/feed-forward parts, theta-hat, bump weights,
 PPB ratios ... whatever the controller reports), the PWM sent, arming, flight mode,
-navigator task and events. Term columns are fixed by the controller in use: the
-header is written at the first frame from the keys the controller reports then.
+navigator task and events. Term columns are those of the controller the process
+started with (``controller_terms``); terms of a controller swapped in later that have
+no column are not recorded.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Optional
 
+from onboard.control.base import Controller, Estimate, Reference
 from onboard.vehicle import FrameRecord
 from protocol.flightlog import FlightLogWriter
 
@@ -37,25 +40,25 @@ BASE_COLUMNS = (
        ("nav_current", "<u2"), ("events", "u1")]
 )
 
-MAX_TERMS = 32
+MAX_TERMS = 64
+
+
+def controller_terms(ctrl: Controller) -> list[str]:
+    """The term names a controller reports, from one update of a throw-away copy."""
+    probe = copy.deepcopy(ctrl)
+    probe.reset()
+    est = Estimate(t=0.0, p=(0.0, 0.0, 1.0), on_ground=False)
+    return sorted(probe.update(est, Reference(p=(0.0, 0.0, 1.0))).terms)[:MAX_TERMS]
 
 
 class FlightRecorder:
-    def __init__(self, path: str, meta: dict):
+    def __init__(self, path: str, meta: dict, terms: list[str]):
         self.path = path
-        self.meta = meta
-        self.writer: Optional[FlightLogWriter] = None
-        self.terms: list[str] = []
-
-    def _open(self, rec: FrameRecord) -> None:
-        keys = sorted(rec.cmd.terms)[:MAX_TERMS] if rec.cmd is not None else []
-        self.terms = keys
-        meta = dict(self.meta, tasks=TASKS, events=EVENTS, terms=keys)
-        self.writer = FlightLogWriter(self.path, BASE_COLUMNS + [(f"term_{k}", "<f8") for k in keys], meta)
+        self.terms = list(terms)
+        meta = dict(meta, tasks=TASKS, events=EVENTS, terms=self.terms)
+        self.writer = FlightLogWriter(path, BASE_COLUMNS + [(f"term_{k}", "<f8") for k in self.terms], meta)
 
     def write(self, rec: FrameRecord, armed: bool, mode: int, task: str, nav_current: int) -> None:
-        if self.writer is None:
-            self._open(rec)
         f, e, r = rec.frame, rec.est, rec.ref
         u = rec.cmd.u if rec.cmd is not None else (0.0, 0.0, 0.0, 0.0)
         ed = rec.cmd.euler_d if rec.cmd is not None else (0.0, 0.0, 0.0)
@@ -74,5 +77,4 @@ class FlightRecorder:
         self.writer.write(vals)
 
     def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
+        self.writer.close()

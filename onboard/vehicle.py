@@ -52,6 +52,7 @@ class VehiclePipeline:
         self.record: Optional[FrameRecord] = None
         self._was_active = False
         self._pending: list = []
+        self._task_prev = "idle"
         self.frames = 0
 
     @property
@@ -78,7 +79,9 @@ class VehiclePipeline:
         cmd = None
         ref = Reference(p=est.p, psi=est.euler[2])
         if active:
-            if not self._was_active:
+            # a fresh start when the motors start and when Offboard tracking begins: the
+            # controller's time zero (PPB funnels, parameter estimates) is the task's start
+            if not self._was_active or (self.nav.task == "offboard" and self._task_prev != "offboard"):
                 self.controller.reset()
             ref = self.nav.reference(est)
             self._pending = self.nav.events
@@ -91,6 +94,7 @@ class VehiclePipeline:
         else:
             pwm, sat = [0.0] * 4, False
         self._was_active = active
+        self._task_prev = self.nav.task
         self.u_prev = effective_inputs(pwm)
         out = ActuatorFrame(frame.time_usec, tuple(pwm), self.commander.armed)
         self.last = out

@@ -26,6 +26,7 @@ Unknown keys and ill-typed values are refused with a message naming the key.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
@@ -140,15 +141,20 @@ def world_from_dict(doc: dict, n_vehicles: int) -> WorldConfig:
 
 
 def load_world(path: str | None, n_vehicles: int) -> WorldConfig:
+    """Read a world file: TOML, or the same structure as JSON (``.json``)."""
     if path is None:
         return world_from_dict({}, n_vehicles)
     try:
         with open(path, "rb") as f:
-            doc = tomllib.load(f)
+            doc = json.load(f) if path.endswith(".json") else tomllib.load(f)
     except OSError as exc:
         raise ConfigError(f"{path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: expected a table at the top level")
     try:
         return world_from_dict(doc, n_vehicles)
     except ConfigError as exc:

@@ -1,0 +1,181 @@
+"""Evaluators of the thesis's experiments: metrics, claims and figures from the logs.
+
+Each takes the scenario, the per-case data (gcs.scenario.CaseData, the tracking window
+with ground truth) and the output directory, and returns (metrics, claims, figures).
+Claims are the thesis's statements, checked on this run; a claim that does not hold
+is reported as false, never tuned into holding.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Callable
+
+import numpy as np
+
+from gcs.scenario import CaseData, Scenario
+from onboard.control import registry
+from onboard.control.gains import with_overrides
+from onboard.parameters import VehicleParameters
+from sitl.config import world_from_dict
+
+
+def _errors(d: CaseData, scn: Scenario) -> np.ndarray:
+    """p - p_d(t) (4.10) against the analytic reference, per frame."""
+    pd = np.array([scn.reference.sample(t)[0] for t in d.t])
+    return d.p - pd
+
+
+def _true_params(d: CaseData):
+    return world_from_dict(d.world, 1).params[0]
+
+
+def _case_gains(d: CaseData, scn: Scenario):
+    """The gains dataclass the case's controller flew with (defaults + the case's params)."""
+    case = next(c for c in scn.cases if c.name == d.name)
+    vp = VehicleParameters(case.controller)
+    for k, v in case.params.items():
+        vp.store.set(k, v)
+    return with_overrides(registry.GAINS[case.controller](), vp.controller_gains(case.controller))
+
+
+def ppb_ratio(e: np.ndarray, t: np.ndarray, lateral, altitude) -> np.ndarray:
+    """|e_j| over its one-sided bound of (4.12), rho of (4.11), per frame and axis."""
+    out = np.empty_like(e)
+    for j, pp in ((0, lateral), (1, lateral), (2, altitude)):
+        rho = (pp.rho0_m - pp.rho_inf_m) * np.exp(-pp.k_1ps * t) + pp.rho_inf_m
+        ej = e[:, j]
+        out[:, j] = np.where(ej >= 0, ej / (pp.delta_up * rho), -ej / (pp.delta_low * rho))
+    return out
+
+
+def batch_inertia_ls(d: CaseData, axis: int, P, lam: float = 2.0) -> float:
+    """theta = 1/J fitted by batch least squares to the same parametric model (3.22) the
+    online identifier uses, on the logged estimated rate and applied input: what the data
+    over the whole window can tell, for comparison with the online estimate."""
+    from onboard.control.ls_identification import DiscreteFilter, _poly
+    b, sK, h = P.motor_bandwidth_radps, 2.0 * P.arm_length_m * P.armature_gain_N, 0.005
+    log = d.log
+    rate = log["dphi"] if axis == 0 else log["dtheta"]
+    u = (log["pwm1"] - log["pwm2"]) / 2 if axis == 0 else (log["pwm3"] - log["pwm4"]) / 2
+    fz = DiscreteFilter([1.0, 0.0], [1.0, lam], h, "foh")
+    fp = DiscreteFilter([sK * b], _poly([-lam, -b]), h, "zoh")
+    z = np.array([fz.step(float(r), h) for r in rate])
+    ph = np.array([fp.step(float(x), h) for x in np.r_[0.0, u[:-1]]])
+    z, ph = z[200:], ph[200:]
+    return float(np.dot(z, ph) / np.dot(ph, ph))
+
+
+def total_variation(x: np.ndarray) -> float:
+    return float(np.abs(np.diff(x)).sum())
+
+
+def _figures(scn: Scenario, data: dict[str, CaseData], out_dir: str, **kw) -> list[str]:
+    try:
+        from gcs import plots
+    except ImportError:  # pragma: no cover - plotting is optional at import time
+        return []
+    return plots.scenario_figures(scn, data, out_dir, **kw)
+
+
+# --- Chapter 3: attitude tracking, Kalman vs complementary --------------------------------------
+
+def ch3_attitude(scn: Scenario, data: dict[str, CaseData], out_dir: str):
+    settle = float(scn.settings.get("settle_s", 10.0))
+    metrics: dict = {}
+    for name, d in data.items():
+        ed = np.array([scn.reference.attitude(t) for t in d.t])
+        w = d.t >= settle
+        err = d.euler - ed
+        dt = np.diff(d.t, prepend=d.t[0])
+        P = _true_params(d)
+        metrics[f"mse_roll_{name}"] = float(np.mean(err[w, 0] ** 2))
+        metrics[f"mse_pitch_{name}"] = float(np.mean(err[w, 1] ** 2))
+        # Table 3.4's "average consumption by u_phi": mean |u| over the tracking window
+        metrics[f"effort_roll_{name}"] = float(np.sum(np.abs(d.u[w, 0]) * dt[w]) / np.sum(dt[w]))
+        metrics[f"effort_pitch_{name}"] = float(np.sum(np.abs(d.u[w, 1]) * dt[w]) / np.sum(dt[w]))
+        th = d.term("th_phi")
+        if th is not None:
+            metrics[f"theta_hat_final_{name}"] = float(th[-1])
+            metrics[f"theta_hat_final_pitch_{name}"] = float(d.term("th_theta")[-1])
+        metrics[f"theta_batch_ls_{name}"] = batch_inertia_ls(d, 0, P)
+        metrics["theta_true"] = 1.0 / P.inertia_kgm2[0]
+        metrics["theta_true_pitch"] = 1.0 / P.inertia_kgm2[1]
+    k, c = scn.settings.get("kalman_case", "kalman"), scn.settings.get("complementary_case", "complementary")
+    theta_ok = all(abs(metrics[f"theta_hat_final_{n}"] - metrics["theta_true"]) <= 0.1 * metrics["theta_true"]
+                   for n in data if f"theta_hat_final_{n}" in metrics)
+    metrics["theta_hat_final"] = metrics.get(f"theta_hat_final_{k}")
+    claims = {
+        "kalman_mse_below_complementary_roll": metrics[f"mse_roll_{k}"] < metrics[f"mse_roll_{c}"],
+        "kalman_mse_below_complementary_pitch": metrics[f"mse_pitch_{k}"] < metrics[f"mse_pitch_{c}"],
+        "theta_hat_within_10pct_of_true": theta_ok,
+    }
+    return metrics, claims, _figures(scn, data, out_dir, attitude=True)
+
+
+# --- Chapter 4: spiral with PPB, proposed vs benchmarks ------------------------------------------
+
+def ch4_spiral(scn: Scenario, data: dict[str, CaseData], out_dir: str):
+    metrics: dict = {}
+    ppb_cases = scn.settings.get("ppb_cases", ["proposed", "benchmark3"])
+    for name, d in data.items():
+        e = _errors(d, scn)
+        n = np.linalg.norm(e, axis=1)
+        metrics[f"rms_error_m_{name}"] = float(np.sqrt(np.mean(n ** 2)))
+        metrics[f"max_error_m_{name}"] = float(n.max())
+        after = d.t >= float(scn.settings.get("steady_after_s", 30.0))
+        metrics[f"rms_error_steady_m_{name}"] = float(np.sqrt(np.mean(n[after] ** 2))) if after.any() else None
+        g = _case_gains(d, scn)
+        if hasattr(g, "ppb_lateral") and (name in ppb_cases):
+            r = ppb_ratio(e, d.t, g.ppb_lateral, g.ppb_altitude)
+            metrics[f"max_ppb_ratio_{name}"] = float(r.max())
+            metrics[f"max_ppb_ratio_axes_{name}"] = [float(x) for x in r.max(axis=0)]
+    claims = {f"max_ppb_ratio_below_1_{n}": metrics[f"max_ppb_ratio_{n}"] < 1.0
+              for n in ppb_cases if f"max_ppb_ratio_{n}" in metrics}
+    return metrics, claims, _figures(scn, data, out_dir, ppb=True)
+
+
+def ch4_adaptive(scn: Scenario, data: dict[str, CaseData], out_dir: str):
+    """Indirect (4.4.2) vs direct (4.6) adaptive attitude on the spiral: both track."""
+    metrics: dict = {}
+    tol = float(scn.settings.get("track_rms_m", 0.3))
+    after = float(scn.settings.get("steady_after_s", 20.0))
+    claims = {}
+    for name, d in data.items():
+        n = np.linalg.norm(_errors(d, scn), axis=1)
+        w = d.t >= after
+        metrics[f"rms_error_m_{name}"] = float(np.sqrt(np.mean(n ** 2)))
+        metrics[f"rms_error_after_{int(after)}s_m_{name}"] = float(np.sqrt(np.mean(n[w] ** 2)))
+        metrics[f"max_error_m_{name}"] = float(n.max())
+        claims[f"tracks_{name}"] = metrics[f"rms_error_after_{int(after)}s_m_{name}"] < tol
+    return metrics, claims, _figures(scn, data, out_dir)
+
+
+# --- Chapter 5: ALQC vs AMC transient ------------------------------------------------------------
+
+def ch5_transient(scn: Scenario, data: dict[str, CaseData], out_dir: str):
+    window = float(scn.settings.get("transient_s", 50.0))
+    metrics: dict = {}
+    for name, d in data.items():
+        n = np.linalg.norm(_errors(d, scn), axis=1)
+        w = d.t <= window
+        metrics[f"peak_error_{name}_m"] = float(n[w].max())
+        metrics[f"rms_error_{name}_m"] = float(np.sqrt(np.mean(n ** 2)))
+        # total variation of the attitude inputs u_phi, u_theta: chattering in the sense of 5.8.4
+        metrics[f"control_tv_{name}"] = total_variation(d.u[:, 0]) + total_variation(d.u[:, 1])
+        th = d.term("th_phi")
+        if th is not None:
+            metrics[f"theta_hat_final_{name}"] = float(th[-1])
+    a, m = scn.settings.get("alqc_case", "alqc"), scn.settings.get("amc_case", "amc")
+    metrics["theta_true"] = 1.0 / _true_params(next(iter(data.values()))).inertia_kgm2[0]
+    claims = {"amc_smoother_than_alqc": metrics[f"control_tv_{m}"] < metrics[f"control_tv_{a}"]}
+    return metrics, claims, _figures(scn, data, out_dir, bumps=True)
+
+
+EXPERIMENTS: dict[str, Callable] = {
+    "ch3_attitude": ch3_attitude,
+    "ch4_spiral": ch4_spiral,
+    "ch4_adaptive": ch4_adaptive,
+    "ch5_transient": ch5_transient,
+}
