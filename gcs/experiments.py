@@ -72,11 +72,8 @@ def total_variation(x: np.ndarray) -> float:
 
 
 def _figures(scn: Scenario, data: dict[str, CaseData], out_dir: str, **kw) -> list[str]:
-    try:
-        from gcs import plots
-    except ImportError:  # pragma: no cover - plotting is optional at import time
-        return []
-    return plots.scenario_figures(scn, data, out_dir, **kw)
+    from gcs import scenario_figures
+    return scenario_figures.draw(scn, data, out_dir, **kw)
 
 
 # --- Chapter 3: attitude tracking, Kalman vs complementary --------------------------------------
@@ -173,7 +170,37 @@ def ch5_transient(scn: Scenario, data: dict[str, CaseData], out_dir: str):
     return metrics, claims, _figures(scn, data, out_dir, bumps=True)
 
 
+# --- Chapter 6: fixed-wing spiral surveillance --------------------------------------------------
+
+def ch6_fixedwing(scn: Scenario, data: dict[str, CaseData], out_dir: str):
+    """Lateral tracking of the surveillance spiral (6.6.1) by the LQT (6.19)-(6.20)."""
+    from sitl.fixedwing import VMAX_BY_ROLE
+    metrics: dict = {}
+    claims = {}
+    settle = float(scn.settings.get("settle_s", 0.0))
+    for name, d in data.items():
+        pd = np.array([scn.reference.sample(t)[0] for t in d.t])
+        w = d.t >= settle
+        lat = np.hypot(d.p[:, 0] - pd[:, 0], d.p[:, 1] - pd[:, 1])
+        # heading error against the reference heading (6.9) the controller computed
+        e_psi = (d.euler[:, 2] - d.euler_d[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        metrics[f"rms_lateral_error_m_{name}"] = float(np.sqrt(np.mean(lat[w] ** 2)))
+        metrics[f"max_lateral_error_m_{name}"] = float(lat[w].max())
+        metrics[f"rms_heading_error_rad_{name}"] = float(np.sqrt(np.mean(e_psi[w] ** 2)))
+        v_c, w_c = d.u[:, 0], d.u[:, 1]
+        vmax = VMAX_BY_ROLE["leader"]
+        metrics[f"v_c_range_{name}"] = [float(v_c.min()), float(v_c.max())]
+        metrics[f"w_c_range_{name}"] = [float(w_c.min()), float(w_c.max())]
+        claims[f"commands_within_table_6_1_{name}"] = bool(
+            v_c.min() >= 5.0 - 1e-6 and v_c.max() <= vmax + 1e-6 and np.abs(w_c).max() <= 1.2 + 1e-6)
+    first = next(iter(data))
+    metrics["rms_lateral_error_m"] = metrics[f"rms_lateral_error_m_{first}"]
+    metrics["rms_heading_error_rad"] = metrics[f"rms_heading_error_rad_{first}"]
+    return metrics, claims, _figures(scn, data, out_dir, fixedwing=True)
+
+
 EXPERIMENTS: dict[str, Callable] = {
+    "ch6_fixedwing": ch6_fixedwing,
     "ch3_attitude": ch3_attitude,
     "ch4_spiral": ch4_spiral,
     "ch4_adaptive": ch4_adaptive,

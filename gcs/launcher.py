@@ -64,6 +64,7 @@ class SwarmSpec:
     duration: Optional[float] = None
     home: Optional[tuple[float, float, float]] = None   # onboard --home (lat, lon, alt AMSL)
     serial_daq: bool = False     # DAQ links over pseudo-terminal serial lines (protocol/ptybridge.py)
+    vehicle_type: str = "quad"   # or "fixedwing"
 
 
 class Swarm:
@@ -85,6 +86,7 @@ class Swarm:
         cmd = [sys.executable, "-m", "sitl.main", "--vehicles", str(s.vehicles), "--seed", str(s.seed),
                "--port-offset", str(s.port_offset), "--tick-hz", str(s.tick_hz)]
         cmd.append("--lockstep" if s.lockstep else "--realtime")
+        cmd += ["--type", s.vehicle_type]
         if not s.lockstep:
             cmd += ["--speed", str(s.speed)]
         cmd.append("--wait-clock" if s.wait_clock else "--clock")
@@ -103,7 +105,8 @@ class Swarm:
         s = self.spec
         ctrl = s.controllers[i] if s.controllers else s.controller
         cmd = [sys.executable, "-m", "onboard.main", "--sysid", str(i + 1), "--controller", ctrl,
-               "--attitude-filter", s.attitude_filter, "--port-offset", str(s.port_offset)]
+               "--attitude-filter", s.attitude_filter, "--port-offset", str(s.port_offset),
+               "--type", s.vehicle_type]
         if s.onboard_daq_urls and i < len(s.onboard_daq_urls):
             cmd += ["--daq", s.onboard_daq_urls[i]]
         if s.log_dir:

@@ -46,7 +46,7 @@ class ArchimedeanSpiral:
         s, w = self.speed_mps, self.omega_radps
         cw, sw = math.cos(w * t), math.sin(w * t)
         ox, oy, oz = self.offset
-        return ((ox + s * t * cw, oy + s * t * sw, oz),
+        return ((ox + s * t * cw, oy + s * t * sw, oz),  # noqa: E501
                 (s * cw - s * t * w * sw, s * sw + s * t * w * cw, 0.0),
                 (-2 * s * w * sw - s * t * w * w * cw, 2 * s * w * cw - s * t * w * w * sw, 0.0))
 

@@ -70,6 +70,7 @@ class Scenario:
     reference: Any
     cases: list[Case]
     settings: dict
+    vehicle_type: str = "quad"
 
 
 def _num(v: Any, key: str) -> float:
@@ -99,7 +100,10 @@ def load_scenario(path: str) -> Scenario:
         if not isinstance(start, list) or len(start) != 3:
             raise ScenarioError("scenario.start: expected [x, y, z]")
         start = tuple(_num(x, "scenario.start") for x in start)
-        if not 0.3 <= start[2] <= 20.0:
+        vtype = head.get("vehicle_type", "quad")
+        if vtype not in ("quad", "fixedwing"):
+            raise ScenarioError("scenario.vehicle_type must be quad or fixedwing")
+        if vtype == "quad" and not 0.3 <= start[2] <= 20.0:
             raise ScenarioError("scenario.start: altitude must be within [0.3, 20] m")
         try:
             ref = reference_from(doc.get("reference", {}))
@@ -121,7 +125,7 @@ def load_scenario(path: str) -> Scenario:
             raise ScenarioError("case names must be unique")
         return Scenario(path, head.get("name", os.path.splitext(os.path.basename(path))[0]), typ,
                         head.get("description", ""), dur, int(head.get("seed", 0)), start,
-                        doc.get("world", {}), ref, cases, doc.get("settings", {}))
+                        doc.get("world", {}), ref, cases, doc.get("settings", {}), vtype)
     except ScenarioError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
 
@@ -144,11 +148,13 @@ class TrackingRun:
     reference: Any
     start: tuple[float, float, float]
     duration_s: float
+    airborne: bool = False        # a fixed-wing aircraft starts in flight: no takeoff
     phase: str = "connect"
     t_phase: float = 0.0
     t_track: Optional[float] = None
     error: Optional[str] = None
     _last_hb: float = -1.0
+    _hb_at_track: int = 0
 
     @property
     def done(self) -> bool:
@@ -193,7 +199,7 @@ class TrackingRun:
         elif ph == "arm":
             r = conn.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             if r == M.MAV_RESULT_ACCEPTED:
-                self._to("takeoff", t)
+                self._to("prestream" if self.airborne else "takeoff", t)
             elif el > 10:
                 self._fail(f"arming refused ({r})")
         elif ph == "takeoff":
@@ -218,12 +224,13 @@ class TrackingRun:
                 if r != M.MAV_RESULT_ACCEPTED:
                     return self._fail(f"Offboard refused ({r}): {v.texts[-1:] }")
                 self.t_track = t
+                self._hb_at_track = v.heartbeats
                 self._to("track", t)
         elif ph == "track":
             if el >= self.duration_s:
                 self._to("done", t)
                 return
-            if not v.armed:
+            if not v.armed and v.heartbeats > self._hb_at_track:   # a heartbeat since tracking began
                 return self._fail(f"disarmed during tracking at t={el:.1f} s")
             # the setpoint for the next tick's time: the vehicle extrapolates in between
             self._stream(el + 1.0 / STREAM_HZ)
@@ -234,7 +241,8 @@ def fly_case(scn: Scenario, case: Case, out_dir: str, seed: int, port_offset: in
     """One lockstep flight; returns where its logs went and when tracking started."""
     os.makedirs(out_dir, exist_ok=True)
     world = _merge(scn.world, case.world)
-    world = _merge(world, {"vehicle": [{"spawn": [scn.start[0], scn.start[1], 0.0]}]}) \
+    spawn_z = scn.start[2] if scn.vehicle_type == "fixedwing" else 0.0
+    world = _merge(world, {"vehicle": [{"spawn": [scn.start[0], scn.start[1], spawn_z]}]}) \
         if "vehicle" not in world else world
     world_path = os.path.join(out_dir, "world.json")
     with open(world_path, "w") as f:
@@ -242,13 +250,15 @@ def fly_case(scn: Scenario, case: Case, out_dir: str, seed: int, port_offset: in
     spec = SwarmSpec(vehicles=1, lockstep=True, wait_clock=True, tick_hz=STREAM_HZ, seed=seed,
                      port_offset=port_offset, controller=case.controller,
                      attitude_filter=case.attitude_filter, world=world_path, log_dir=out_dir,
-                     onboard_params=[f"{k}={v!r}" for k, v in case.params.items()])
+                     onboard_params=[f"{k}={v!r}" for k, v in case.params.items()],
+                     vehicle_type=scn.vehicle_type)
     swarm = Swarm(spec)
     t0 = time.monotonic()
     swarm.start()
     clock = ClockClient(swarm.ports)
     session = VehicleSession(0, swarm.ports)
-    run = TrackingRun(session, scn.reference, scn.start, scn.duration_s)
+    run = TrackingRun(session, scn.reference, scn.start, scn.duration_s,
+                      airborne=scn.vehicle_type == "fixedwing")
     tick = None
     try:
         clock.attach()

@@ -52,6 +52,7 @@ class VehicleView:
     reached: list[int] = field(default_factory=list)
     texts: list[str] = field(default_factory=list)
     messages: int = 0
+    heartbeats: int = 0
 
     @property
     def mode(self) -> Optional[FlightMode]:
@@ -65,6 +66,7 @@ class VehicleView:
         t = msg.get_type()
         if t == "HEARTBEAT":
             self.heartbeat = True
+            self.heartbeats += 1
             self.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
             self.custom_mode = msg.custom_mode
             self.system_status = msg.system_status

@@ -77,9 +77,11 @@ class Peer:
 
 class GroundEndpoint:
     def __init__(self, sysid: int, links: list[Link], pipeline: VehiclePipeline, home: tm.Home,
-                 takeoff_alt_rel: Callable[[], float] = lambda: 1.0, compid: int = 1):
+                 takeoff_alt_rel: Callable[[], float] = lambda: 1.0, compid: int = 1,
+                 mav_type: int = M.MAV_TYPE_QUADROTOR):
         self.sysid = sysid
         self.compid = compid
+        self.mav_type = mav_type
         self.links = links
         self.pipeline = pipeline
         self.commander: Commander = pipeline.commander
@@ -147,7 +149,7 @@ class GroundEndpoint:
     def _build(self, msg_id: int, rec: Optional[FrameRecord]):
         c = self.commander
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
-            return tm.heartbeat(c, self.daq_ok)
+            return tm.heartbeat(c, self.daq_ok, self.mav_type)
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             errors = sum(l.stats.bad_frames for l in self.links)
             return tm.sys_status(rec, self.daq_ok, errors)
@@ -198,7 +200,7 @@ class GroundEndpoint:
 
     def heartbeat_without_daq(self) -> None:
         """Called by the main loop on the wall clock when no DAQ frames arrive."""
-        self.broadcast(tm.heartbeat(self.commander, False))
+        self.broadcast(tm.heartbeat(self.commander, False, self.mav_type))
         self.broadcast(tm.sys_status(self.pipeline.record, False,
                                      sum(l.stats.bad_frames for l in self.links)))
 

@@ -24,6 +24,7 @@ from onboard.control import registry
 from onboard.endpoint import GroundEndpoint, Peer
 from onboard.mission_items import nav_items
 from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, StateEstimator
+from onboard.fixedwing import FIXEDWING_ACCEPTANCE_M, FixedWingPipeline
 from onboard.navigator import NavParams, Navigator
 from onboard.parameters import VehicleParameters
 from onboard.recorder import FlightRecorder, controller_terms
@@ -48,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="onboard", description=__doc__.split("\n\n")[0])
     ap.add_argument("--sysid", type=int, required=True, help="MAVLink system id (vehicle index + 1)")
     ap.add_argument("--daq", help="DAQ link URL (default udpout:127.0.0.1:4560+i)")
+    ap.add_argument("--type", choices=("quad", "fixedwing"), default="quad",
+                    help="vehicle type: Qball-X4 quadrotor (default) or Piccolo-controlled fixed wing")
     ap.add_argument("--controller", default="baseline", help="controller (see --list-controllers)")
     ap.add_argument("--list-controllers", action="store_true")
     ap.add_argument("--list-params", action="store_true", help="print every parameter and exit")
@@ -73,6 +76,8 @@ class OnboardProcess:
         lat, lon, alt = (float(x) for x in args.home.split(","))
         self.home = Home(lat, lon, alt)
         self.vparams = VehicleParameters(controller=args.controller, attitude_filter=args.attitude_filter)
+        if args.type == "fixedwing":
+            self.vparams.set_initial("NAV_ACC_RAD", str(FIXEDWING_ACCEPTANCE_M))
         for kv in args.param:
             name, _, value = kv.partition("=")
             self.vparams.set_initial(name.strip(), value.strip())
@@ -84,7 +89,9 @@ class OnboardProcess:
             open_link(ports.api_url(i), self.sysid, 1, fast=TELEMETRY_FAST_CODEC),
             open_link(ports.gcs_url(i), self.sysid, 1, fast=TELEMETRY_FAST_CODEC)]
         self.endpoint = GroundEndpoint(self.sysid, links, self.pipeline, self.home,
-                                       takeoff_alt_rel=lambda: self.vparams.get("MIS_TAKEOFF_ALT"))
+                                       takeoff_alt_rel=lambda: self.vparams.get("MIS_TAKEOFF_ALT"),
+                                       mav_type=(mavlink.MAV_TYPE_FIXED_WING if args.type == "fixedwing"
+                                                 else mavlink.MAV_TYPE_QUADROTOR))
         self.vparams.attach(self)
         send = lambda msg, peer: (self.endpoint.reply(peer, msg) if isinstance(peer, Peer)
                                   else self.endpoint.broadcast(msg))
@@ -92,14 +99,20 @@ class OnboardProcess:
             send, self.sysid, home=(lat, lon, alt), on_changed=self._mission_changed,
             on_set_current=self._mission_set_current)
         self.endpoint.param_server = ParamServer(self.vparams.store, send, self.sysid)
-        self.recorder = FlightRecorder(args.log, {"sysid": self.sysid, "controller": args.controller,
+        terms = (self.pipeline.terms() if args.type == "fixedwing"
+                 else controller_terms(self.pipeline.controller))
+        self.recorder = FlightRecorder(args.log, {"sysid": self.sysid, "vehicle_type": args.type,
+                                                  "controller": "fixedwing_lqt" if args.type == "fixedwing"
+                                                  else args.controller,
                                                   "attitude_filter": args.attitude_filter,
                                                   "params": self.vparams.snapshot()},
-                                       controller_terms(self.pipeline.controller)) if args.log else None
+                                       terms) if args.log else None
         self._stop = False
 
-    def _build_pipeline(self) -> VehiclePipeline:
+    def _build_pipeline(self):
         vp = self.vparams
+        if self.args.type == "fixedwing":
+            return FixedWingPipeline(params=vp.nav_params())
         nav = Navigator(vp.nav_params())
         ctrl = registry.create(vp.controller, params=QballParams(), gains=vp.controller_gains())
         est = StateEstimator(EstimatorParams(attitude_filter=vp.attitude_filter))
@@ -114,10 +127,14 @@ class OnboardProcess:
         self.pipeline.nav.set_current(seq)
 
     def replace_estimator(self, attitude_filter: str) -> None:
+        if self.args.type == "fixedwing":
+            raise ValueError("the fixed-wing mode has no attitude filter to choose")
         self.pipeline.estimator = StateEstimator(EstimatorParams(attitude_filter=attitude_filter))
 
     def replace_controller(self, name: str) -> None:
         """Swap the controller (CTRL_TYPE parameter); refused while flying by the caller."""
+        if self.args.type == "fixedwing":
+            raise ValueError("the fixed-wing mode flies the LQT of Chapter 6 only")
         self.pipeline.controller = registry.create(name, params=QballParams(),
                                                    gains=self.vparams.controller_gains())
 

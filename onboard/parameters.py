@@ -37,7 +37,7 @@ NAV_PARAMS = {  # name: (NavParams field, min, max, description)
     "MPC_ACC_HOR": ("accel_mps2", 0.1, 5.0, "mission acceleration limit, m/s^2"),
     "MPC_Z_VEL_MAX_UP": ("climb_mps", 0.1, 3.0, "climb speed, m/s"),
     "MPC_LAND_SPEED": ("land_mps", 0.1, 2.0, "landing descent speed, m/s"),
-    "NAV_ACC_RAD": ("acceptance_m", 0.02, 10.0, "waypoint acceptance radius, m"),
+    "NAV_ACC_RAD": ("acceptance_m", 0.02, 100.0, "waypoint acceptance radius, m"),
 }
 
 

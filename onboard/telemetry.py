@@ -49,7 +49,8 @@ def time_boot_ms(rec: FrameRecord) -> int:
     return (rec.frame.time_usec // 1000) & 0xFFFFFFFF
 
 
-def heartbeat(cmd: Commander, daq_ok: bool) -> mavlink.MAVLink_heartbeat_message:
+def heartbeat(cmd: Commander, daq_ok: bool,
+              mav_type: int = mavlink.MAV_TYPE_QUADROTOR) -> mavlink.MAVLink_heartbeat_message:
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if cmd.armed:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -64,7 +65,7 @@ def heartbeat(cmd: Commander, daq_ok: bool) -> mavlink.MAVLink_heartbeat_message
         state = mavlink.MAV_STATE_ACTIVE
     else:
         state = mavlink.MAV_STATE_STANDBY
-    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+    return mavlink.MAVLink_heartbeat_message(mav_type, mavlink.MAV_AUTOPILOT_PX4,
                                              base, cmd.mode.custom_mode, state, 3)
 
 

@@ -40,6 +40,9 @@ class ConfigError(ValueError):
     """A bad world configuration; the message names the offending key."""
 
 
+FIXEDWING_ROLES = ("leader", "first", "ordinary")
+
+
 @dataclass
 class VehicleSpawn:
     p: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -50,6 +53,7 @@ class VehicleSpawn:
 class WorldConfig:
     params: list[QballParams] = field(default_factory=list)
     spawns: list[VehicleSpawn] = field(default_factory=list)
+    roles: list[str] = field(default_factory=list)   # fixed-wing: Table 6.1 speed limits by role
     wind: WindField = field(default_factory=WindField)
     sensors: SensorSpec = field(default_factory=SensorSpec)
 
@@ -87,7 +91,7 @@ def _plant_overrides(base: QballParams, table: dict, where: str) -> QballParams:
             kw[k] = _vec(v, 3, key)
         elif k in _PLANT_KEYS:
             kw[k] = _num(v, key)
-        elif k in ("spawn", "yaw_deg"):
+        elif k in ("spawn", "yaw_deg", "role"):
             continue
         else:
             raise ConfigError(f"{key}: unknown key")
@@ -121,6 +125,10 @@ def world_from_dict(doc: dict, n_vehicles: int) -> WorldConfig:
         if "yaw_deg" in t:
             spawn.yaw_rad = math.radians(_num(t["yaw_deg"], f"vehicle[{i}].yaw_deg"))
         w.spawns.append(spawn)
+        role = t.get("role", "leader" if i == 0 else "first" if i == 1 else "ordinary")
+        if role not in FIXEDWING_ROLES:
+            raise ConfigError(f"vehicle[{i}].role: must be one of {', '.join(FIXEDWING_ROLES)}")
+        w.roles.append(role)
     wind = doc.get("wind", {})
     for k in wind:
         if k not in ("mean_mps", "gust_amp_mps", "gust_period_s"):

@@ -120,3 +120,60 @@ class FixedWingPlant:
 
 
 __all__ = ["FixedWingParams", "FixedWingPlant", "VMAX_BY_ROLE", "limit_command", "derivatives"]
+
+
+class FixedWingFleet:
+    """N fixed-wing plants behind the interface the sitl host drives (as QballPlant):
+    ``step(commands, dt)``, ``state(i)`` with the keys the sensor models read, ``acceleration(i)``,
+    ``get_x(i)`` padded to the 16 truth-log columns. A command is (v_c, w_c, p_zc, unused),
+    carried on the DAQ link in HIL_ACTUATOR_CONTROLS.controls[0..2] (protocol/daq.py). The
+    aircraft fly level: roll and pitch are the autopilot's business, not modelled (Section 2.1.2).
+    """
+
+    gravity_mps2 = 9.81
+
+    def __init__(self, params: Sequence[FixedWingParams]):
+        self.planes = [FixedWingPlant(p) for p in params]
+        self.params = [_FleetParams(p) for p in params]
+        self.n = len(self.planes)
+        self.on_ground = [False] * self.n
+        self.touchdown_speed_mps = [0.0] * self.n
+        self.t = 0.0
+
+    def set_state(self, i: int, p=(0.0, 0.0, 100.0), euler=(0.0, 0.0, 0.0), v=None, hover=False) -> None:
+        self.planes[i].set_state(p=p, psi=euler[2])
+
+    def step(self, commands: Sequence[Sequence[float]], dt: float) -> None:
+        if len(commands) != self.n:
+            raise ValueError(f"expected commands for {self.n} aircraft, got {len(commands)}")
+        for plane, u in zip(self.planes, commands):
+            plane.step(u[:3], dt)
+        self.t += dt
+
+    def state(self, i: int) -> dict:
+        s = self.planes[i].state()
+        c, sn = math.cos(s["psi"]), math.sin(s["psi"])
+        return {"t": self.t, "p": s["p"], "euler": (0.0, 0.0, s["psi"]),
+                "v": (s["v"] * c, s["v"] * sn, s["zdot"]), "w": (0.0, 0.0, s["w"]),
+                "speed": s["v"], "u": s["u"], "on_ground": False}
+
+    def acceleration(self, i: int) -> tuple[float, float, float]:
+        pl = self.planes[i]
+        d = derivatives(pl.x, pl.u, pl.params)
+        px, py, v, psi, w, z, zd = pl.x
+        c, s = math.cos(psi), math.sin(psi)
+        # d/dt (v cos psi, v sin psi) and the altitude acceleration
+        return (d[2] * c - v * s * w, d[2] * s + v * c * w, d[6])
+
+    def get_x(self, i: int) -> list[float]:
+        """Truth-log row: [p_x, p_y, p_z, 0, 0, psi, v_x, v_y, v_z, 0, 0, w, v, 0, 0, 0]."""
+        s = self.state(i)
+        return [*s["p"], 0.0, 0.0, s["euler"][2], *s["v"], 0.0, 0.0, s["w"][2], s["speed"], 0.0, 0.0, 0.0]
+
+
+@dataclass(frozen=True)
+class _FleetParams:
+    """What the host reads from a vehicle's parameters."""
+
+    plane: FixedWingParams
+    gravity_mps2: float = 9.81

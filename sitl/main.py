@@ -20,15 +20,19 @@ from protocol.ports import PortPlan
 from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 from sitl.config import ConfigError, load_world
 from sitl.host import TRUTH_COLUMNS, LockstepTimeout, SimVehicle, SitlHost
+from sitl.fixedwing import FixedWingFleet, FixedWingParams
 from sitl.qball import QballPlant
 from sitl.sensors import SensorSuite
 
 SITL_SYSID = 250
+FIXEDWING_DEFAULT_ALT_M = 100.0
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sitl", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--vehicles", type=int, default=1, help="number of Qball-X4 plants (default 1)")
+    ap.add_argument("--vehicles", type=int, default=1, help="number of plants (default 1)")
+    ap.add_argument("--type", choices=("quad", "fixedwing"), default="quad",
+                    help="Qball-X4 quadrotors (default) or Piccolo-controlled fixed-wing aircraft")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
                       help="wait for every vehicle's answer each frame (default)")
@@ -75,7 +79,10 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 2
     ports = PortPlan(offset=args.port_offset)
-    plant = QballPlant(world.params, wind=world.wind)
+    if args.type == "quad":
+        plant = QballPlant(world.params, wind=world.wind)
+    else:
+        plant = FixedWingFleet([FixedWingParams.for_role(r) for r in world.roles])
     vehicles = []
     try:
         for i in range(args.vehicles):
@@ -84,7 +91,10 @@ def main(argv: list[str] | None = None) -> int:
             if hasattr(link, "learn_peers"):
                 link.learn_peers = False  # the host binds the vehicle's address itself
             s = world.spawns[i]
-            plant.set_state(i, p=s.p, euler=(0.0, 0.0, s.yaw_rad))
+            p = s.p
+            if args.type == "fixedwing" and p[2] <= 0.0:
+                p = (p[0], p[1], FIXEDWING_DEFAULT_ALT_M)   # aircraft spawn in flight
+            plant.set_state(i, p=p, euler=(0.0, 0.0, s.yaw_rad))
             vehicles.append(SimVehicle(i, link, SensorSuite(world.sensors, args.seed, i)))
         clock = None
         if args.clock or args.wait_clock:
