@@ -17,8 +17,9 @@ from typing import Optional, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.clock import ClockClient, Tick
-from gcs.launcher import Swarm, SwarmSpec
+from gcs import lockstep
+from gcs.clock import Tick
+from gcs.launcher import SwarmSpec
 from gcs.metrics import distance_to_path, rms
 from gcs.session import VehicleSession
 from protocol import mission as mp
@@ -151,9 +152,6 @@ def summary(run: MissionRun, tick: Optional[Tick], wall_s: float) -> dict:
         "max_tracking_error_m": max(run.track_errors, default=0.0),
         "closest_approach_m": {str(k): round(d, 4) for k, d in run.closest.items()},
         "mission_time_s": (run.t_mission_end - run.t_start) if run.t_mission_end and run.t_start else None,
-        "sim_time_s": sim,
-        "wall_time_s": wall_s,
-        "real_time_factor": sim / wall_s if wall_s > 0 else 0.0,
         "landed": run.phase == "done" and run.session.view.on_ground and not run.session.view.armed,
         "final_position_m": list(truth.p) if truth is not None else None,
         "error": run.error,
@@ -165,49 +163,31 @@ FLY_TICK_HZ = 10.0  # the mission script needs no more; each tick is four extra 
 
 def fly(items: list[MissionItem], home: Home, spec: SwarmSpec, tick_timeout_s: float = 30.0) -> dict:
     """Fly ``items`` with one vehicle in lockstep; return the summary dict."""
-    spec.lockstep = True
     spec.tick_hz = FLY_TICK_HZ
-    spec.wait_clock = True
     spec.home = tuple(home)
     if spec.log_dir is None:
         spec.log_dir = tempfile.mkdtemp(prefix="qball-fly-")
-    swarm = Swarm(spec)
-    ports = swarm.ports
-    t0 = time.monotonic()
-    swarm.start()
-    clock = ClockClient(ports)
-    session = VehicleSession(0, ports)
-    run = MissionRun(session, items, home)
-    tick = None
-    t_first = None
-    try:
-        clock.attach()
-        while not run.done:
-            try:
-                tick = clock.wait_tick(timeout=tick_timeout_s)
-                if t_first is None:
-                    t_first = time.monotonic()
-            except TimeoutError as exc:
-                dead = swarm.dead()
-                raise FlightError(f"{exc}; exited: {', '.join(dead) or 'none'}") from None
-            session.flush()
+    holder: dict = {}
+
+    class Script:
+        done = False
+
+        def on_tick(self, tick, sessions):
+            run = holder.get("run") or holder.setdefault("run", MissionRun(sessions[0], items, home))
             run.on_tick(tick)
-            clock.ack(tick)
-    finally:
-        t_end = time.monotonic()
-        wall = t_end - t0
-        clock.detach()
-        swarm.stop()
-        clock.close()
-        session.close()
-    out = summary(run, tick, wall)
-    loop = t_end - t_first if t_first is not None else 0.0
-    out["startup_wall_s"] = (t_first - t0) if t_first is not None else wall
-    out["loop_real_time_factor"] = out["sim_time_s"] / loop if loop > 0 else 0.0
+            self.done = run.done
+
+    try:
+        res = lockstep.run(spec, Script(), tick_timeout_s)
+    except lockstep.LockstepError as exc:
+        raise FlightError(str(exc)) from None
+    run = holder["run"]
+    out = summary(run, res.tick, res.wall_s)
+    out.update(res.timing())
     out["seed"] = spec.seed
     out["controller"] = spec.controller
     out["attitude_filter"] = spec.attitude_filter
-    out["flight_logs"] = [p for p in swarm.flight_logs if os.path.exists(p)]
-    out["truth_log"] = swarm.truth_log
+    out["flight_logs"] = [p for p in res.swarm.flight_logs if os.path.exists(p)]
+    out["truth_log"] = res.swarm.truth_log
     out["log_dir"] = spec.log_dir
     return out

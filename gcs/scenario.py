@@ -30,8 +30,9 @@ from typing import Any, Optional
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.clock import ClockClient, Tick
-from gcs.launcher import Swarm, SwarmSpec
+from gcs import lockstep
+from gcs.clock import Tick
+from gcs.launcher import SwarmSpec
 from gcs.references import AttitudeSine, reference_from
 from gcs.session import VehicleSession
 from protocol import flightlog, frames, params
@@ -252,32 +253,26 @@ def fly_case(scn: Scenario, case: Case, out_dir: str, seed: int, port_offset: in
                      attitude_filter=case.attitude_filter, world=world_path, log_dir=out_dir,
                      onboard_params=[f"{k}={v!r}" for k, v in case.params.items()],
                      vehicle_type=scn.vehicle_type)
-    swarm = Swarm(spec)
-    t0 = time.monotonic()
-    swarm.start()
-    clock = ClockClient(swarm.ports)
-    session = VehicleSession(0, swarm.ports)
-    run = TrackingRun(session, scn.reference, scn.start, scn.duration_s,
-                      airborne=scn.vehicle_type == "fixedwing")
-    tick = None
-    try:
-        clock.attach()
-        while not run.done:
-            try:
-                tick = clock.wait_tick(timeout=tick_timeout_s)
-            except TimeoutError as exc:
-                raise RuntimeError(f"case {case.name}: {exc}; exited: {', '.join(swarm.dead()) or 'none'}")
-            session.flush()
+    holder: dict = {}
+
+    class Script:
+        done = False
+
+        def on_tick(self, tick, sessions):
+            run = holder.get("run") or holder.setdefault("run", TrackingRun(
+                sessions[0], scn.reference, scn.start, scn.duration_s,
+                airborne=scn.vehicle_type == "fixedwing"))
             run.on_tick(tick)
-            clock.ack(tick)
-    finally:
-        clock.detach()
-        swarm.stop()
-        clock.close()
-        session.close()
+            self.done = run.done
+
+    try:
+        res = lockstep.run(spec, Script(), tick_timeout_s)
+    except lockstep.LockstepError as exc:
+        raise RuntimeError(f"case {case.name}: {exc}") from None
+    run, swarm, tick = holder["run"], res.swarm, res.tick
     return {"case": case.name, "error": run.error, "t_track": run.t_track,
             "flight_log": swarm.flight_logs[0], "truth_log": swarm.truth_log, "world": world,
-            "sim_time_s": tick.t if tick else 0.0, "wall_time_s": time.monotonic() - t0}
+            **res.timing()}
 
 
 # --- logs -> aligned arrays ----------------------------------------------------------------------

@@ -122,8 +122,14 @@ class VehicleSession:
 
     def flush(self, timeout: float = 10.0) -> None:
         """TIMESYNC round trip; all telemetry up to the answer lands in ``view``."""
+        self.wait_flush(self.send_flush(), timeout)
+
+    def send_flush(self) -> int:
         token = next(_tokens)
         self.conn.send(M.MAVLink_timesync_message(0, token))
+        return token
+
+    def wait_flush(self, token: int, timeout: float = 10.0) -> None:
         deadline = time.monotonic() + timeout
         last = time.monotonic()
         while True:
