@@ -96,15 +96,31 @@ def cmd_fly(args) -> int:
     plan = _load_plan(args.mission)
     if not plan.mission:
         raise CliError(f"{plan.source}: no mission items")
-    spec = _spec_from(args, 1)
+    n = getattr(args, "vehicles", 1)
+    spec = _spec_from(args, n)
     spec.serial_daq = getattr(args, "serial", False)
     try:
-        out = fly(plan.mission, plan.home, spec)
+        if n > 1 or getattr(args, "formation", None):
+            out = _fly_formation(args, plan, spec)
+        else:
+            out = fly(plan.mission, plan.home, spec)
     except FlightError as exc:
         raise CliError(f"flight failed: {exc}", 1) from None
     out["mission"] = plan.source
     if args.json:
         print(json.dumps(out))
+    elif "vehicles" in out:
+        ok = "all landed" if out["landed"] else f"NOT all landed ({out['error']})"
+        print(f"formation {out['formation']} of {len(out['vehicles'])}: leader reached "
+              f"{out['waypoints_reached']}/{out['waypoints_total']} waypoints, {ok}")
+        print(f"  leader tracking error: rms {out['rms_tracking_error_m']:.3f} m; formation edge error: "
+              f"max {out['edge_error_max_m']:.3f} m, rms {out['edge_error_rms_m']:.3f} m")
+        for v in out["vehicles"]:
+            fe = f", follow error rms {v['follow_error_rms_m']:.3f} m" if v["follow_error_rms_m"] is not None else ""
+            print(f"  vehicle {v['sysid']} ({v['role']}): {'landed' if v['landed'] else 'NOT landed'}{fe}")
+        print(f"  {out['sim_time_s']:.1f} s simulated in {out['wall_time_s']:.1f} s "
+              f"(x{out['real_time_factor']:.1f} real time), seed {out['seed']}")
+        return 0 if out["landed"] else 1
     else:
         ok = "landed" if out["landed"] else f"NOT landed ({out['error']})"
         print(f"mission {plan.source}: {out['waypoints_reached']}/{out['waypoints_total']} waypoints "
@@ -138,6 +154,19 @@ def cmd_run(args) -> int:
         print(f"  figures: {', '.join(out['figures']) or 'none'}")
         print(f"  output: {out['out_dir']} ({out['wall_time_s']:.1f} s wall)")
     return 0 if out["passed"] else 1
+
+
+def _fly_formation(args, plan, spec):
+    from gcs import formation as F
+    from gcs.swarmfly import fly_formation
+    n = spec.vehicles
+    try:
+        f = F.load(args.formation) if args.formation else F.default(n, spacing_m=args.spacing)
+    except F.FormationError as exc:
+        raise CliError(str(exc)) from None
+    if args.formation and n > 1 and len(f.members) != n:
+        raise CliError(f"--vehicles {n} but {args.formation} has {len(f.members)} vehicles")
+    return fly_formation(plan.mission, plan.home, f, spec)
 
 
 # --- swarm --------------------------------------------------------------------------------------
@@ -324,6 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--json", action="store_true", help="print one JSON object")
             p.add_argument("--serial", action="store_true",
                            help="carry the DAQ link over a pseudo-terminal serial line")
+            p.add_argument("--vehicles", type=int, default=1, help="fly a formation of N (the leader flies the mission)")
+            p.add_argument("--formation", help="formation TOML (default: the 5.8.4 triangle strip)")
+            p.add_argument("--spacing", type=float, default=2.0, help="default formation spacing d*, m (default 2)")
         p.add_argument("--log-dir", help="where the flight logs go (default: a new temp dir)")
         p.set_defaults(func=cmd_fly)
         if name == "demo":
