@@ -189,5 +189,6 @@ def fly(items: list[MissionItem], home: Home, spec: SwarmSpec, tick_timeout_s: f
     out["attitude_filter"] = spec.attitude_filter
     out["flight_logs"] = [p for p in res.swarm.flight_logs if os.path.exists(p)]
     out["truth_log"] = res.swarm.truth_log
+    out["tlog"] = res.tlog
     out["log_dir"] = spec.log_dir
     return out

@@ -9,6 +9,7 @@ every message sent either way before it has been processed), calls
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import Optional, Protocol
@@ -16,6 +17,7 @@ from typing import Optional, Protocol
 from gcs.clock import ClockClient, Tick
 from gcs.launcher import Swarm, SwarmSpec
 from gcs.session import FlushTimeout, VehicleSession
+from gcs.tlog import SimClock, TlogWriter
 
 
 class Script(Protocol):
@@ -35,6 +37,7 @@ class LockstepResult:
     wall_s: float
     startup_wall_s: float
     loop_wall_s: float
+    tlog: Optional[str] = None
 
     @property
     def sim_s(self) -> float:
@@ -54,7 +57,10 @@ def flush_all(sessions: list[VehicleSession], timeout: float = 10.0) -> None:
         s.wait_flush(tok, timeout)
 
 
-def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0) -> LockstepResult:
+def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0,
+        tlog_path: Optional[str] = None) -> LockstepResult:
+    """``tlog_path``: record every vehicle's traffic with the ground station there
+    (default: ``<log_dir>/session.tlog`` when the spec has a log directory)."""
     spec.lockstep = True
     spec.wait_clock = True
     swarm = Swarm(spec)
@@ -62,6 +68,13 @@ def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0) -> Lockst
     swarm.start()
     clock = ClockClient(swarm.ports)
     sessions = [VehicleSession(i, swarm.ports) for i in range(spec.vehicles)]
+    if tlog_path is None and spec.log_dir:
+        tlog_path = os.path.join(spec.log_dir, "session.tlog")
+    simclock = SimClock()
+    tlog = TlogWriter(tlog_path, clock=simclock) if tlog_path else None
+    if tlog is not None:
+        for s in sessions:
+            s.conn.link.tap = tlog.tap
     tick = None
     t_first = None
     try:
@@ -73,6 +86,7 @@ def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0) -> Lockst
                 raise LockstepError(f"{exc}; exited: {', '.join(swarm.dead()) or 'none'}") from None
             if t_first is None:
                 t_first = time.monotonic()
+            simclock.t_sim = tick.t
             try:
                 flush_all(sessions)
             except FlushTimeout as exc:
@@ -86,5 +100,7 @@ def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0) -> Lockst
         clock.close()
         for s in sessions:
             s.close()
+        if tlog is not None:
+            tlog.close()
     return LockstepResult(swarm, tick, t_end - t0, (t_first or t_end) - t0,
-                          t_end - t_first if t_first is not None else 0.0)
+                          t_end - t_first if t_first is not None else 0.0, tlog_path)

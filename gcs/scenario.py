@@ -271,7 +271,8 @@ def fly_case(scn: Scenario, case: Case, out_dir: str, seed: int, port_offset: in
         raise RuntimeError(f"case {case.name}: {exc}") from None
     run, swarm, tick = holder["run"], res.swarm, res.tick
     return {"case": case.name, "error": run.error, "t_track": run.t_track,
-            "flight_log": swarm.flight_logs[0], "truth_log": swarm.truth_log, "world": world,
+            "flight_log": swarm.flight_logs[0], "truth_log": swarm.truth_log, "tlog": res.tlog,
+            "world": world,
             **res.timing()}
 
 
@@ -338,5 +339,8 @@ def run_scenario(scn: Scenario, out_dir: Optional[str] = None, seed: Optional[in
     return {"scenario": scn.name, "type": scn.type, "passed": bool(claims) and all(claims.values()) and not failed,
             "metrics": metrics, "claims": claims, "figures": figures, "failed_cases": failed,
             "seed": seed, "duration_s": scn.duration_s, "out_dir": out_dir,
-            "logs": {n: {"flight_log": r["flight_log"], "truth_log": r["truth_log"]} for n, r in runs.items()},
+            "logs": {n: {"flight_log": r["flight_log"], "truth_log": r["truth_log"], "tlog": r["tlog"]}
+                     for n, r in runs.items()},
+            "tlog": [r["tlog"] for r in runs.values()],
+            "flight_logs": [r["flight_log"] for r in runs.values()],
             "wall_time_s": time.monotonic() - t0}

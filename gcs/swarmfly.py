@@ -234,6 +234,7 @@ def fly_formation(items: list[MissionItem], home: Home, formation: Formation, sp
         })
     out["flight_logs"] = [p for p in res.swarm.flight_logs if os.path.exists(p)]
     out["truth_log"] = res.swarm.truth_log
+    out["tlog"] = res.tlog
     out["log_dir"] = spec.log_dir
     out["seed"] = spec.seed
     out["controller"] = spec.controller
