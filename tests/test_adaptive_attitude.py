@@ -182,3 +182,27 @@ def test_registration_and_overrides():
 def test_unknown_gain_is_refused_by_name():
     with pytest.raises(ValueError, match="k1"):
         CONTROLLERS["benchmark2"][1](NOM, {"k1": 0.2})
+
+
+def test_vertical_observer_feeds_the_altitude_law_and_is_held_on_the_ground():
+    """Chapter4Controller passes p_z, v_z, v_z-dot of backstepping.VerticalObserver to the
+    position law (docs/controllers.md, "Chapter 4 in the real pipeline"); 0 switches it off."""
+    c = CONTROLLERS["benchmark3"][1](NOM)
+    hover = NOM.hover_pwm
+    est = Estimate(t=0.0, p=(0, 0, 1.0), v=(0, 0, 0.3), thrust_z=hover, on_ground=False)
+    cmd = c.update(est, Reference(p=(0, 0, 1.0)))
+    assert cmd.terms["z_obs"] == 1.0 and cmd.terms["vz_obs"] == 0.3       # seeded from the estimate
+    # a noisy estimated velocity moves the observer's only through the slow correction
+    for k in range(1, 11):
+        est = Estimate(t=0.005 * k, p=(0, 0, 1.0 + 0.0015 * k), v=(0, 0, 0.3 + (-1) ** k * 0.2),
+                       thrust_z=hover, on_ground=False)
+        cmd = c.update(est, Reference(p=(0, 0, 1.0)))
+    assert abs(cmd.terms["vz_obs"] - 0.3) < 0.01
+    # on the ground it follows the estimate (no disturbance wind-up against the floor)
+    g = CONTROLLERS["benchmark3"][1](NOM)
+    for k in range(50):
+        cmd = g.update(Estimate(t=0.005 * k, p=(0, 0, 0.0), thrust_z=0.004, on_ground=True),
+                       Reference(p=(0, 0, 0.0)))
+    assert cmd.terms["z_obs"] == 0.0 and cmd.terms["vz_obs"] == 0.0 and cmd.terms["dz_obs"] == 0.0
+    off = CONTROLLERS["benchmark3"][1](NOM, gains={"pos.vz_obs_radps": 0.0})
+    assert off.vobs is None and "z_obs" not in off.update(est, Reference(p=(0, 0, 1.0))).terms

@@ -274,7 +274,10 @@ def test_printed_472_funnel_leaves_its_bounds_in_closed_loop():
     g = Chapter4Gains(ppb_lateral=PPB_LATERAL_472)
     c = Chapter4Controller(NOM, g, ppb=True, adaptation="none", name="benchmark3")
     log = fly(c, spiral, 22.0, p0=(9.0, 1.0, 0.2))
-    assert max_ratio(log) > 1.0
+    # the error reaches the bound (4.12); the controller then restarts the lateral funnel
+    # (backstepping.BacksteppingPosition._funnels) instead of saturating, and counts it
+    assert log[-1][2].terms["ppb_restarts_l"] >= 1 and c.pos.restarts_l >= 1
+    assert max_ratio(log) > 0.9
 
 
 def test_funnel_time_starts_at_first_update_after_reset():
@@ -290,3 +293,150 @@ def test_funnel_time_starts_at_first_update_after_reset():
                    Reference(p=(0, 0, 1)))
     assert cmd.terms["rho_l"] == pytest.approx(PPB_LATERAL_STABLE.rho0_m)
     assert input_gains(NOM)[2] == pytest.approx(4 * 4.0 / (120.0 * 0.04))
+
+
+# --- in the onboard pipeline: vertical observer, funnel edge, start and restart ----------------
+
+def altitude_loop_radius(rho_frozen, observer_w, kf="sonar", thrust_scale=1.0):
+    """Spectral radius of the linearised 200 Hz altitude loop at hover as the pipeline runs it:
+    plant (z, v_z, T_z; its thrust gain ``thrust_scale`` x nominal), sensor y = z, the
+    estimator's constant-jerk AxisKF (sonar or mocap gain) and its T_z lag model (2.4) driven
+    by the applied u, then the position law fed either the KF's (p_z, v_z) (observer_w None)
+    or VerticalObserver's. Built from the real classes, Jacobian by central differences."""
+    from onboard.control.backstepping import VerticalObserver
+    from onboard.estimation.position import AxisKF, PositionKFParams, steady_state_gain
+    ts = 0.005
+    P = PositionKFParams()
+    gain = steady_state_gain(ts, P.jerk_noise_mps3, P.sonar_noise_m if kf == "sonar" else P.mocap_noise_m)
+    pz = None if rho_frozen is None else PPBParams(rho_frozen * 1.0000001, rho_frozen, 0.3, 1.0, 0.4)
+    bp = BacksteppingPosition(M, G, K, B, BacksteppingGains(), None, pz)
+    Ac = np.array([[0, 1, 0], [0, 0, 4 / M], [0, 0, -B]])
+    Mx = np.zeros((4, 4))
+    Mx[:3, :3], Mx[:3, 3] = Ac, [0, 0, thrust_scale * K * B]
+    E = la.expm(Mx * ts)
+    Ad, Bd = E[:3, :3], E[:3, 3]
+    T0, U0 = M * G / 4, NOM.hover_pwm
+
+    def step(s):      # s = [z v Tz | kf p v a | T_z model | u_prev | obs z v d a_prev], deviations
+        ax = AxisKF(ts, gain)
+        ax.p, ax.v, ax.a = 1.0 + s[3], s[4], s[5]
+        ax.predict()
+        ax.correct(1.0 + s[0])
+        th = (1 - B * ts) * s[6] + B * ts * K * s[7]               # estimator.py, in newtons
+        Tz = T0 + th
+        a_m = 4 * Tz / M - G
+        o = np.zeros(4)
+        if observer_w is None:
+            zc, vc, vzd = ax.p, ax.v, None
+        else:
+            ob = VerticalObserver(observer_w)
+            ob.started, ob.z, ob.v, ob.d, ob._a = True, 1.0 + s[8], s[9], s[10], s[11]
+            zc, vc, vzd = ob.update(ts, ax.p, ax.v, a_m)
+            o = [ob.z - 1.0, ob.v, ob.d, ob._a]
+        bp.reset()
+        u = bp.update(0.0, (0, 0, zc), (0, 0, vc), (0, 0, 0), (0, 0, 0), Tz, (0, 0, 1.0), (0, 0, 0),
+                      (0, 0, 0), vz_dot=vzd)[2] - U0
+        x = Ad @ s[0:3] + Bd * u
+        return np.concatenate([x, [ax.p - 1.0, ax.v, ax.a, th, u], o])
+    n, h = 12, 1e-6
+    J = np.column_stack([(step(h * np.eye(n)[i]) - step(-h * np.eye(n)[i])) / (2 * h) for i in range(n)])
+    return np.abs(np.linalg.eigvals(J)).max()
+
+
+def test_altitude_loop_is_unstable_on_the_estimators_velocity_and_stable_with_the_observer():
+    """Root cause of the in-pipeline failure: k4 = 20, k5 = 100 close a ~20 rad/s velocity loop;
+    the estimator's v_z (constant-jerk filter, no thrust input) lags 30 deg at 10 rad/s and
+    100 deg at 20 rad/s, and the loop is unstable even without PPB (benchmark 2)."""
+    for kf in ("sonar", "mocap"):
+        for r in (None, 0.3, 0.04):
+            assert altitude_loop_radius(r, None, kf) > 1.005, (kf, r)
+    # VerticalObserver (w = 3 rad/s, the default): stable for every funnel width down to the
+    # printed rho_zinf = 0.04 m, and with the true thrust gain 20 % off the model's
+    assert BacksteppingGains().vz_obs_radps == 3.0
+    for r in (None, 1.25, 0.3, 0.1, 0.04):
+        for s in (0.8, 1.0, 1.2):
+            assert altitude_loop_radius(r, 3.0, "sonar", s) < 0.995, (r, s)
+
+
+def test_vertical_observer_follows_the_model_without_lag_and_estimates_the_disturbance():
+    from onboard.control.backstepping import VerticalObserver
+    ob = VerticalObserver(3.0)
+    h, d_true = 0.005, -0.4                      # e.g. drag / thrust-gain error, m/s^2
+    z, v = 1.0, 0.0
+    ob.update(h, z, v, 0.0)
+    worst = 0.0
+    for k in range(int(10 / h)):
+        t = k * h
+        a_m = 2.0 * math.sin(6.0 * t)            # a 6 rad/s thrust excitation, above w
+        a = a_m + d_true
+        v += h * a
+        z += h * v
+        zo, vo, ad = ob.update(h, z, v, a_m)
+        if t > 4.0:
+            worst = max(worst, abs(vo - v))
+    assert worst < 0.01 and ob.d == pytest.approx(d_true, abs=0.01) and ad == pytest.approx(a, abs=0.05)
+    # on the ground (hold) it is re-seeded from the estimate: no wind-up of d against the floor
+    ob.update(h, 0.0, 0.0, -G, hold=True)
+    assert (ob.z, ob.v, ob.d) == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError):
+        VerticalObserver(0.0)
+
+
+def test_transform_is_continued_by_its_tangent_beyond_the_margin():
+    from onboard.control.backstepping import LAMBDA_MARGIN
+    du, dl, R = 1.0, 0.4, 0.1
+    rr = (R, 0.0, 0.0, 0.0)
+    for sign, d in ((1, du), (-1, dl)):
+        Lc = sign * d * (1 - LAMBDA_MARGIN)
+        a = transform(Lc * R - sign * 1e-9, 0, 0, rr, du, dl)
+        b = transform(Lc * R + sign * 1e-9, 0, 0, rr, du, dl)
+        assert b[0] == pytest.approx(a[0], abs=1e-6) and b[1] == pytest.approx(a[1], rel=1e-5)   # C^1
+        far = transform(sign * 3 * d * R, 0, 0, rr, du, dl)
+        assert math.isfinite(far[0]) and far[1] == pytest.approx(b[1], rel=1e-9)   # Theta bounded
+        assert far[0] == pytest.approx(S_inv(Lc, du, dl) + b[1] * (sign * 3 * d * R - Lc * R), rel=1e-9)
+    # the old clamp (Lambda held at 1e-3 from the bound) gave ~50x this Theta at the edge
+    assert transform(2 * du * R, 0, 0, rr, du, dl)[1] < 12 / R
+    # time derivatives stay those of the continued map (finite differences, error outside)
+    p = PPB_ALTITUDE_472
+    e = lambda t: 1.3 * rho(t, p)[0] + 0.01 * math.sin(3 * t)
+    ed = lambda t: (e(t + 1e-6) - e(t - 1e-6)) / 2e-6
+    edd = lambda t: (e(t + 1e-4) - 2 * e(t) + e(t - 1e-4)) / 1e-8
+    f = lambda t: transform(e(t), ed(t), edd(t), rho(t, p), p.delta_up, p.delta_low, order=2)
+    for t in (1.0, 4.0):
+        hh = 1e-4
+        a, b, c = f(t - hh), f(t), f(t + hh)
+        d = [(x2 - x0) / (2 * hh) for x0, x2 in zip(a, c)]
+        assert d[0] == pytest.approx(b[9], rel=1e-4) and d[1] == pytest.approx(b[2], rel=1e-4)
+        assert d[3] == pytest.approx(b[4], rel=1e-4) and d[4] == pytest.approx(b[5], rel=1e-3)
+
+
+def test_funnel_start_keeps_the_printed_funnel_or_widens_it_and_restarts_on_violation():
+    gains = BacksteppingGains()
+    bp = BacksteppingPosition(M, G, K, B, gains, PPB_LATERAL_STABLE, PPB_ALTITUDE_472)
+    hover = dict(euler=(0, 0, 0), rates=(0, 0, 0), Tz=M * G / 4, v_d=(0, 0, 0), a_d=(0, 0, 0))
+
+    def upd(t, p, pd=(0.0, 0.0, 1.0), v=(0, 0, 0)):
+        return bp.update(t, p, v, hover["euler"], hover["rates"], hover["Tz"], pd, hover["v_d"],
+                         hover["a_d"])[3]
+    # the thesis's initial error (-1, 1, 0.2) is inside the printed funnels: kept as printed
+    tr = upd(0.0, (-1.0, 1.0, 1.2))
+    assert bp.run_l is PPB_LATERAL_STABLE and bp.run_z is PPB_ALTITUDE_472
+    assert tr["rho_l"] == pytest.approx(3.58) and tr["ppb_restarts_l"] == 0.0
+    # a task starting outside: rho_0 raised so that |e(0)| is at lam0_max = 0.5 of its bound
+    bp.reset()
+    tr = upd(0.0, (3.0, 0.0, 0.0))               # e_z = -1 < -0.4 x 1.25
+    assert bp.run_l.rho0_m == pytest.approx(3.0 / (0.5 * 0.7))
+    assert bp.run_z.rho0_m == pytest.approx(1.0 / (0.5 * 0.4))
+    assert tr["ppb_x"] == pytest.approx(0.5) and tr["ppb_z"] == pytest.approx(0.5)
+    assert bp.run_z.rho_inf_m == PPB_ALTITUDE_472.rho_inf_m and (bp.restarts_l, bp.restarts_z) == (0, 0)
+    assert all(math.isfinite(x) for x in upd(0.005, (3.0, 0.0, 0.0)).values())
+    # mid-task: an error leaving (4.12) restarts that funnel around it (floor rho_inf)
+    bp.reset()
+    upd(0.0, (0.0, 0.0, 1.0))
+    tr = upd(20.0, (0.0, 0.0, 1.0))
+    assert tr["rho_z"] == pytest.approx(rho(20.0, PPB_ALTITUDE_472)[0])
+    tr = upd(20.005, (0.0, 0.0, 1.0), pd=(0.0, 0.0, 1.3))     # setpoint jump, e_z = -0.3
+    assert bp.restarts_z == 1 and tr["ppb_restarts_z"] == 1.0 and bp.restarts_l == 0
+    assert bp.run_z.rho0_m == pytest.approx(0.3 / (0.5 * 0.4)) and tr["ppb_z"] == pytest.approx(0.5)
+    tr = upd(21.005, (0.0, 0.0, 1.1), pd=(0.0, 0.0, 1.3))
+    assert tr["rho_z"] == pytest.approx(rho(1.0, bp.run_z)[0]) and bp.restarts_z == 1

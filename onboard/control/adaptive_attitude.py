@@ -32,6 +32,11 @@ instead of cancelling it (tests show both). theta-hat_3 is projected onto its bo
 multiplies the damping term); Euler integration (gamma is small). gamma = 0.05 by default
 (thesis silent; a few seconds of adaptation on the excitation of a position step).
 
+Vertical channel: the position law gets p_z, v_z and v_z-dot from backstepping.VerticalObserver
+(driven by the thrust state T_z = K est.thrust_z and the attitude through (4.4), corrected by the
+estimated altitude; ``pos.vz_obs_radps``, 0 = use the estimate directly); x/y come from the
+estimate. See backstepping.py and docs/controllers.md ("Chapter 4 in the real pipeline").
+
 Controllers registered here (Section 4.7.1):
   ppb_indirect (3) = PPB backstepping position + indirect adaptive attitude (proposed)
   ppb_direct   (4) = PPB backstepping position + direct adaptive attitude (Section 4.6)
@@ -50,7 +55,7 @@ import scipy.linalg as la
 from onboard.control.alqt import DtClock, angles_from_f1
 from onboard.control.gains import with_overrides
 from onboard.control.backstepping import (PPB_ALTITUDE_472, PPB_LATERAL_STABLE, BacksteppingGains,
-                                          BacksteppingPosition, PPBParams)
+                                          BacksteppingPosition, PPBParams, VerticalObserver)
 from onboard.control.base import ControlCommand, Estimate, Reference
 from onboard.control.ls_identification import CH4_LS, AttitudeLS3, LSParams
 from onboard.control.registry import register
@@ -197,11 +202,14 @@ class Chapter4Controller:
         self.bounds = [(p.lower, p.upper) for p in lsp]
         if adaptation == "indirect":
             self.ls = [AttitudeLS3(K, b, p) for p in lsp]
+        self.vobs = VerticalObserver(self.g.pos.vz_obs_radps) if self.g.pos.vz_obs_radps > 0 else None
         self.clock = DtClock()
         self.reset()
 
     def reset(self) -> None:
         self.pos.reset()
+        if self.vobs is not None:
+            self.vobs.reset()
         self.clock.reset()
         for f in self.cf:
             f.reset()
@@ -219,8 +227,16 @@ class Chapter4Controller:
         phi, th, psi = est.euler
         w = est.rates
         Tz = self.K * est.thrust_z
-        f1x, f1y, uz, terms = self.pos.update(est.t, est.p, est.v, est.euler, w, Tz,
-                                              ref.p, ref.v, ref.a)
+        p, v, vz_dot = est.p, est.v, None
+        if self.vobs is not None:
+            m, g0 = self.params.mass_kg, self.params.gravity_mps2
+            a_m = 4.0 * math.cos(phi) * math.cos(th) * Tz / m - g0          # (4.4)
+            z_o, v_o, vz_dot = self.vobs.update(dt, est.p[2], est.v[2], a_m, hold=est.on_ground)
+            p, v = (est.p[0], est.p[1], z_o), (est.v[0], est.v[1], v_o)
+        f1x, f1y, uz, terms = self.pos.update(est.t, p, v, est.euler, w, Tz,
+                                              ref.p, ref.v, ref.a, vz_dot=vz_dot)
+        if self.vobs is not None:
+            terms["z_obs"], terms["vz_obs"], terms["dz_obs"] = p[2], v[2], self.vobs.d
         if ref.euler is not None:
             targets = ref.euler
             lim = False

@@ -30,14 +30,25 @@ Altitude (4.24)-(4.33):
     u_z = (b T_z - k5 z5 - 4c/m z4 + alpha5-dot) / (K b).
 
 Derivatives are exact chain rule, not numerical differentiation: every alpha-dot is a
-function of measured states (p, v, T_z, attitude and rates), the reference (p_d, v_d, a_d) and
+function of the states (p, v, T_z, attitude and rates), the reference (p_d, v_d, a_d) and
 rho's analytic derivatives. Where a second derivative of the state is needed (alpha4-ddot in
-alpha5-dot) v_z-dot is taken from the model (4.4) with the measured T_z and attitude. The
-reference jerk is taken as 0 (``Reference`` carries none). Everything is plain floats.
+alpha5-dot) v_z-dot is taken from the model (4.4) with the measured T_z and attitude, or is
+passed in (``vz_dot``: the chapter-4 controllers pass VerticalObserver's). The reference
+jerk is taken as 0 (``Reference`` carries none). Everything is plain floats.
 
-Outside the funnel (|Lambda| reaching delta) eps is undefined; a flight stack must not NaN,
-so Lambda is clamped to (1 - 1e-3) of the bound and the violation is reported through the PPB
-ratio (e/(delta_up rho) for e >= 0, -e/(delta_low rho) for e < 0; < 1 inside the funnel).
+In the onboard pipeline (docs/controllers.md, "Chapter 4 in the real pipeline"): the
+altitude law needs a v_z with little phase lag up to ~20 rad/s (k4 = 20, k5 = 100), which the
+estimator's motion-capture/sonar filter does not give; the chapter-4 controllers therefore
+feed p_z, v_z and v_z-dot from ``VerticalObserver``, an input-aware observer driven by T_z.
+
+Outside the funnel eps = S^-1(Lambda) is undefined. (a) At the start of a task (first update
+after ``reset``) a funnel whose printed rho_0 does not contain e(0) is started with rho_0
+raised so that |e(0)| is at ``lam0_max`` (0.5) of its bound. (b) Near the edge,
+|Lambda| > (1 - LAMBDA_MARGIN) delta, S^-1 is continued by its tangent (C^1, bounded Theta).
+(c) If the estimated error nevertheless leaves (4.12), the guarantee is lost; that funnel is
+restarted around the current error and the restart counted (``ppb_restarts_l/z``): keeping the
+barrier would saturate u_z bang-bang and diverge. The PPB ratio (e/(delta_up rho) for e >= 0,
+-e/(delta_low rho) for e < 0; < 1 inside the funnel) is reported against the funnel in force.
 
 ``ppb=None`` gives plain backstepping (benchmark controller 2): eps = e, Theta = 1,
 no rho terms.
@@ -46,7 +57,7 @@ no rho terms.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -130,32 +141,38 @@ def ppb_ratio(e: float, r: float, du: float, dl: float) -> float:
     return e / (du * r) if e >= 0.0 else -e / (dl * r)
 
 
-LAMBDA_MARGIN = 1e-3
+LAMBDA_MARGIN = 0.05
 
 
 def transform(e: float, ed: float, edd: float, rr: tuple[float, float, float, float] | None,
-              du: float = 1.0, dl: float = 1.0, order: int = 1):
+              du: float = 1.0, dl: float = 1.0, order: int = 1, margin: float = LAMBDA_MARGIN):
     """Error transformation and its time derivatives.
 
     Returns (eps, Theta, Theta_dot, q, q_dot, q_ddot, r, r_dot, r_ddot, eps_dot) where
     q = eps/Theta, r = e rho-dot/rho; with ``rr=None`` the identity transform (no PPB).
     ``order`` = 1 computes what alpha-dot needs; 2 also the second derivatives (altitude).
+
+    Inside [-(1 - margin) dl, (1 - margin) du] eps = S^-1(Lambda) exactly. Beyond it, S^-1 is
+    continued by its tangent (C^1): eps grows linearly, dS^-1/dLambda stays at its value at
+    the edge, so Theta is bounded and every derivative below is that of the continued map.
     """
     if rr is None:
         return e, 1.0, 0.0, e, ed, edd, 0.0, 0.0, 0.0, ed
     R, Rd, Rdd, Rddd = rr
     L = e / R
-    lo, hi = -dl * (1.0 - LAMBDA_MARGIN), du * (1.0 - LAMBDA_MARGIN)
-    if L < lo:
-        L = lo
-    elif L > hi:
-        L = hi
+    lo, hi = -dl * (1.0 - margin), du * (1.0 - margin)
     Ld = (ed - L * Rd) / R
-    A = 1.0 / (L + dl)
-    B = 1.0 / (du - L)
-    eps = 0.5 * math.log(du * (L + dl) / (dl * (du - L)))   # S_inv
-    D = 0.5 * (A + B)
-    D1 = 0.5 * (B * B - A * A)
+    Lc = lo if L < lo else hi if L > hi else L
+    A = 1.0 / (Lc + dl)
+    B = 1.0 / (du - Lc)
+    D = 0.5 * (A + B)                                        # dS^-1/dLambda
+    eps = 0.5 * math.log(du * (Lc + dl) / (dl * (du - Lc)))  # S_inv
+    if Lc != L:                                              # tangent continuation
+        eps += D * (L - Lc)
+        D1 = D2 = 0.0
+    else:
+        D1 = 0.5 * (B * B - A * A)
+        D2 = A * A * A + B * B * B
     Th = D / R
     Thd = (D1 * Ld - Th * Rd) / R
     epsd = D * Ld
@@ -168,7 +185,6 @@ def transform(e: float, ed: float, edd: float, rr: tuple[float, float, float, fl
     if order < 2:
         return eps, Th, Thd, q, qd, 0.0, r, rd, 0.0, epsd
     Ldd = (edd - 2.0 * Ld * Rd - L * Rdd) / R
-    D2 = A * A * A + B * B * B
     epsdd = D1 * Ld * Ld + D * Ldd
     Thdd = (D2 * Ld * Ld + D1 * Ldd - 2.0 * Thd * Rd - Th * Rdd) / R
     qdd = (epsdd - 2.0 * qd * Thd - q * Thdd) / Th
@@ -190,6 +206,55 @@ class BacksteppingGains:
     tilt_max_rad: float = 0.35          # bound on the tilt from (4.22)-(4.23)
     min_thrust_frac: float = 0.5        # T_z used in 1/T_z, 1/c floored at this x hover (Rem. 4.4.1)
     min_tilt_cos: float = 0.5           # floor on cos phi cos theta in (4.29)/(4.32) (Rem. 4.4.2)
+    vz_obs_radps: float = 3.0           # vertical observer poles (VerticalObserver); 0 = raw estimate
+    lam0_max: float = 0.5               # funnel start: |e(0)| placed at most this fraction of its bound
+
+
+class VerticalObserver:
+    """Input-aware observer of the vertical channel, x = [p_z, v_z, d_z]:
+
+        p_z' = v_z,   v_z' = a_m + d_z,   d_z' = 0,   a_m = 4 cos(phi) cos(theta) T_z/m - g   (4.4)
+
+    corrected by the estimator's altitude with gains (3 w, 3 w^2, w^3) (triple pole at -w).
+    The altitude law (4.24)-(4.33) closes a ~20 rad/s velocity loop (k4 = 20, k5 = 100); the
+    estimator's velocity comes from a constant-jerk filter that knows nothing of the thrust and
+    lags by 30 deg at 10 rad/s, 100 deg at 20 rad/s (sonar gains), which destabilises that loop.
+    Driven by the thrust state T_z (itself the lag model (2.4) of the applied input), this
+    observer has no lag at high frequency (the model carries it), follows the estimate below w,
+    and d_z absorbs what (4.4) leaves out (translational drag, thrust-gain error). With
+    ``hold`` (on the ground: the floor, not (4.4), sets the acceleration) it is re-seeded from
+    the estimate. Euler-discretised gains (w dt << 1); the model acceleration is averaged over
+    the frame (trapezoid), as T_z moves during it.
+    """
+
+    def __init__(self, omega_radps: float):
+        if not omega_radps > 0:
+            raise ValueError("observer bandwidth must be positive")
+        w = omega_radps
+        self.l = (3.0 * w, 3.0 * w * w, w * w * w)
+        self.reset()
+
+    def reset(self) -> None:
+        self.started = False
+        self.z = self.v = self.d = 0.0
+        self._a = 0.0
+
+    def update(self, dt: float, z_meas: float, v_meas: float, a_model: float,
+               hold: bool = False) -> tuple[float, float, float]:
+        """(p_z, v_z, v_z-dot) after this frame."""
+        if not self.started or hold or dt <= 0.0:
+            if not self.started or hold:
+                self.z, self.v, self.d, self.started = z_meas, v_meas, 0.0, True
+            self._a = a_model
+            return self.z, self.v, a_model + self.d
+        a = 0.5 * (self._a + a_model) + self.d
+        self._a = a_model
+        z = self.z + dt * self.v + 0.5 * dt * dt * a
+        v = self.v + dt * a
+        e = z_meas - z
+        l1, l2, l3 = self.l
+        self.z, self.v, self.d = z + l1 * dt * e, v + l2 * dt * e, self.d + l3 * dt * e
+        return self.z, self.v, a_model + self.d
 
 
 def lateral_axis(e, ed, v, v_d, a_d, rr, du, dl, k1, k2):
@@ -225,21 +290,66 @@ class BacksteppingPosition:
 
     def reset(self) -> None:
         self.t0: float | None = None
+        self.run_l, self.run_z = self.ppb_l, self.ppb_z     # the funnels in force
+        self.t0_l = self.t0_z = 0.0                         # their start times
+        self.restarts_l = self.restarts_z = 0
 
-    def update(self, t, p, v, euler, rates, Tz, p_d, v_d, a_d):
-        """Tz in newtons (the effective thrust state of (2.6))."""
+    def _funnel_for(self, p: PPBParams, errs, floor: float) -> PPBParams:
+        """p with rho_0 = max(floor, max_j |e_j| / (lam0_max delta_j)), delta_j the bound
+        on e_j's side: every e_j at most ``lam0_max`` of its bound at the funnel's start."""
+        r0 = floor
+        for ej in errs:
+            bound = p.delta_up if ej >= 0 else p.delta_low
+            r0 = max(r0, abs(ej) / (self.k.lam0_max * bound))
+        return p if r0 == p.rho0_m else replace(p, rho0_m=r0)
+
+    def _funnels(self, t: float, e) -> tuple:
+        """rho(t) of the lateral and altitude funnels, started / restarted as needed.
+
+        Start (first update after ``reset``: arming, a new task): (4.12) must hold at t = 0;
+        the printed funnel is used if it contains e(0) (within the exact region of ``transform``,
+        ratio < 1 - LAMBDA_MARGIN), otherwise its rho_0 is raised so that the largest error sits
+        at ``lam0_max`` of its bound (``_funnel_for``), everything else as given. Restart: if the estimated error has left
+        (4.12) (PPB ratio >= 1: a disturbance or a setpoint jump the funnel cannot absorb)
+        the guarantee is already lost, and keeping the barrier would saturate u_z/tilt
+        bang-bang and diverge (tested); that funnel restarts from the current error (floor
+        rho_inf) and ``restarts_l``/``restarts_z`` count it. The lateral funnel is shared by x
+        and y (one rho_l, as in the thesis)."""
         if self.t0 is None:
-            self.t0 = t
-        tau = max(0.0, t - self.t0)
+            self.t0 = self.t0_l = self.t0_z = t
+            inside = 1.0 - LAMBDA_MARGIN
+            for p, errs, attr in ((self.ppb_l, e[:2], "run_l"), (self.ppb_z, e[2:], "run_z")):
+                if p is not None and max(ppb_ratio(ej, p.rho0_m, p.delta_up, p.delta_low)
+                                         for ej in errs) >= inside:
+                    setattr(self, attr, self._funnel_for(p, errs, p.rho0_m))
+        rl = rz = None
+        if self.run_l is not None:
+            p = self.run_l
+            rl = rho(max(0.0, t - self.t0_l), p)
+            if max(ppb_ratio(ej, rl[0], p.delta_up, p.delta_low) for ej in e[:2]) >= 1.0:
+                self.run_l = self._funnel_for(self.ppb_l, e[:2], self.ppb_l.rho_inf_m)
+                self.t0_l, self.restarts_l = t, self.restarts_l + 1
+                rl = rho(0.0, self.run_l)
+        if self.run_z is not None:
+            p = self.run_z
+            rz = rho(max(0.0, t - self.t0_z), p)
+            if ppb_ratio(e[2], rz[0], p.delta_up, p.delta_low) >= 1.0:
+                self.run_z = self._funnel_for(self.ppb_z, e[2:], self.ppb_z.rho_inf_m)
+                self.t0_z, self.restarts_z = t, self.restarts_z + 1
+                rz = rho(0.0, self.run_z)
+        return rl, rz
+
+    def update(self, t, p, v, euler, rates, Tz, p_d, v_d, a_d, vz_dot=None):
+        """Tz in newtons (the effective thrust state of (2.6)); ``vz_dot`` overrides the model
+        (4.4) value of v_z-dot used in alpha5-dot (e.g. the VerticalObserver's)."""
+        ex, ey, ez = p[0] - p_d[0], p[1] - p_d[1], p[2] - p_d[2]
+        rl, rz = self._funnels(t, (ex, ey, ez))
         k, m, g = self.k, self.m, self.g
-        pl, pz = self.ppb_l, self.ppb_z
-        rl = rho(tau, pl) if pl is not None else None
-        rz = rho(tau, pz) if pz is not None else None
+        pl, pz = self.run_l, self.run_z
         du_l, dl_l = (pl.delta_up, pl.delta_low) if pl is not None else (1.0, 1.0)
         du_z, dl_z = (pz.delta_up, pz.delta_low) if pz is not None else (1.0, 1.0)
         Tz_eff = max(Tz, self.Tz_min)
         scale = m / (4.0 * Tz_eff)
-        ex, ey, ez = p[0] - p_d[0], p[1] - p_d[1], p[2] - p_d[2]
         bx, z1x, z2x, _, adx = lateral_axis(ex, v[0] - v_d[0], v[0], v_d[0], a_d[0], rl, du_l, dl_l,
                                             k.k1, k.k2)
         by, z1y, z2y, _, ady = lateral_axis(ey, v[1] - v_d[1], v[1], v_d[1], a_d[1], rl, du_l, dl_l,
@@ -252,7 +362,8 @@ class BacksteppingPosition:
         c = max(cf * ct, k.min_tilt_cos)
         cdot = -sf * ct * rates[0] - cf * st * rates[1] if cf * ct > k.min_tilt_cos else 0.0
         vz = v[2]
-        vz_dot = 4.0 * c * Tz / m - g                               # (4.4), measured T_z
+        if vz_dot is None:
+            vz_dot = 4.0 * c * Tz / m - g                           # (4.4), measured T_z
         ed = vz - v_d[2]
         edd = vz_dot - a_d[2]
         eps, Th, Thd, q, qd, qdd, r, rd, rdd, epsd = transform(ez, ed, edd, rz, du_z, dl_z, order=2)
@@ -276,7 +387,9 @@ class BacksteppingPosition:
             terms["rho_l"] = rl[0]
             terms["ppb_x"] = ppb_ratio(ex, rl[0], du_l, dl_l)
             terms["ppb_y"] = ppb_ratio(ey, rl[0], du_l, dl_l)
+            terms["ppb_restarts_l"] = float(self.restarts_l)
         if rz is not None:
             terms["rho_z"] = rz[0]
             terms["ppb_z"] = ppb_ratio(ez, rz[0], du_z, dl_z)
+            terms["ppb_restarts_z"] = float(self.restarts_z)
         return f1x, f1y, u_z, terms
