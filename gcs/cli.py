@@ -23,7 +23,9 @@ import argparse
 import json
 import logging
 import math
+import os
 import signal
+import tempfile
 import sys
 import time
 from typing import Optional
@@ -83,6 +85,16 @@ def _spec_from(args, vehicles: int) -> SwarmSpec:
 
 
 # --- fly / demo ---------------------------------------------------------------------------------
+
+def _write_spawn_world(f, vehicle_type: str) -> str:
+    """A sitl world file placing the vehicles in the formation's shape."""
+    z0 = 100.0 if vehicle_type == "fixedwing" else 0.0
+    spawns = f.spawns(leader_spawn=(0.0, 0.0, z0))
+    path = os.path.join(tempfile.mkdtemp(prefix="qball-world-"), "world.json")
+    with open(path, "w") as fh:
+        json.dump({"vehicle": [{"spawn": list(spawns[m.id])} for m in f.members]}, fh)
+    return path
+
 
 def _load_plan(path: Optional[str]) -> missions.Plan:
     try:
@@ -176,8 +188,23 @@ def cmd_swarm_launch(args) -> int:
     spec.lockstep = args.lockstep
     spec.speed = args.speed
     spec.quiet = not args.verbose
+    spec.vehicle_type = args.type
     if args.vehicles < 1:
         raise CliError("--vehicles must be at least 1")
+    if args.formation or args.vehicles > 1:
+        from gcs import formation as F
+        try:
+            f = (F.load(args.formation) if args.formation else
+                 F.default(args.vehicles, dimension=2 if args.type == "fixedwing" else 3,
+                           spacing_m=100.0 if args.type == "fixedwing" else 2.0) if args.vehicles >= (3 if args.type == "fixedwing" else 4)
+                 else None)
+        except F.FormationError as exc:
+            raise CliError(str(exc)) from None
+        if f is not None:
+            if args.formation and len(f.members) != args.vehicles:
+                raise CliError(f"--vehicles {args.vehicles} but {args.formation} has {len(f.members)}")
+            spec.world = _write_spawn_world(f, args.type)
+            spec.formation_path = args.formation
     swarm = Swarm(spec)
     stop = []
     signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
@@ -213,40 +240,46 @@ def cmd_swarm_stop(args) -> int:
     return 0
 
 
+def _recorded_swarm(offset: int) -> dict:
+    try:
+        with open(state_path(offset)) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return {}
+
+
 def cmd_status(args) -> int:
-    ports = PortPlan(offset=args.port_offset)
+    from gcs import formation as F
+    from gcs.swarmops import status
+    st = _recorded_swarm(args.port_offset)
+    n = st.get("vehicles", 1)
     if getattr(args, "vehicle_given", False):
-        indices = [args.vehicle]
-    else:
+        n = args.vehicle + 1
+    form = None
+    if st.get("formation"):
         try:
-            with open(state_path(args.port_offset)) as f:
-                indices = list(range(json.load(f)["vehicles"]))
-        except (OSError, ValueError, KeyError):
-            indices = [args.vehicle]
-    rows = []
-    for i in indices:
-        s = VehicleSession(i, ports)
-        hb = s.connect(timeout=args.timeout)
-        if hb:
-            deadline = time.monotonic() + 0.5
-            while time.monotonic() < deadline:
-                s.drain()
-                time.sleep(0.02)
-        v = s.view
-        s.close()
-        if not hb:
-            rows.append(f"{i:>3} {i + 1:>5}  no answer")
-            continue
-        mode = v.mode.label if v.mode else f"custom {v.custom_mode:#x}"
-        landed = {M.MAV_LANDED_STATE_ON_GROUND: "on ground", M.MAV_LANDED_STATE_IN_AIR: "in air",
-                  M.MAV_LANDED_STATE_TAKEOFF: "taking off", M.MAV_LANDED_STATE_LANDING: "landing"}.get(
-            v.landed_state, "?")
-        pos = "(" + ", ".join(f"{x:6.2f}" for x in v.p) + ")"
-        rows.append(f"{i:>3} {i + 1:>5}  {('armed' if v.armed else 'disarmed'):<9} {mode:<9} {landed:<11} "
-                    f"{pos}  mission {v.mission_current + 1 if v.mission_total else 0}/{v.mission_total}")
-    print(f"{'idx':>3} {'sysid':>5}  {'state':<9} {'mode':<9} {'landed':<11} {'position ENU (m)':<25} mission")
-    print("\n".join(rows))
-    return 0 if all("no answer" not in r for r in rows) else 3
+            form = F.load(st["formation"])
+        except F.FormationError:
+            form = None
+    return status(n, PortPlan(offset=args.port_offset), form, getattr(args, "watch", False), args.timeout)
+
+
+def cmd_formation_start(args) -> int:
+    from gcs import formation as F
+    from gcs.swarmops import formation_start
+    try:
+        f = F.load(args.file)
+    except F.FormationError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        return formation_start(f, PortPlan(offset=args.port_offset), args.altitude, args.rate)
+    except RuntimeError as exc:
+        raise CliError(str(exc), 3) from None
+
+
+def cmd_formation_stop(args) -> int:
+    from gcs.swarmops import formation_stop
+    return formation_stop(args.port_offset)
 
 
 # --- mission ------------------------------------------------------------------------------------
@@ -376,9 +409,25 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--realtime", dest="lockstep", action="store_false")
     p.add_argument("--speed", type=float, default=1.0, help="real-time speed factor")
     p.add_argument("--log-dir", help="write flight logs here")
+    p.add_argument("--type", choices=("quad", "fixedwing"), default="quad")
+    p.add_argument("--formation", help="formation TOML: vehicles spawn in its shape")
     p.set_defaults(func=cmd_swarm_launch)
     common(sw.add_parser("stop", help="stop the recorded swarm"), vehicle=False).set_defaults(func=cmd_swarm_stop)
-    common(sw.add_parser("status", help="one row per vehicle"), vehicle=False).set_defaults(func=cmd_status)
+    p = common(sw.add_parser("status", help="one row per vehicle: role, mode, state, position, "
+                                         "tracking and formation error, link"), vehicle=False)
+    p.add_argument("--watch", action="store_true", help="refresh every second (Ctrl-C ends)")
+    p.set_defaults(func=cmd_status)
+
+    fo = sub.add_parser("formation", help="leader-follower formation supervisor (real time)")
+    fo = fo.add_subparsers(dest="formation_cmd", required=True)
+    p = common(fo.add_parser("start", help="take off, engage the followers, supervise until stopped"),
+               vehicle=False)
+    p.add_argument("file", help="formation TOML")
+    p.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude, m")
+    p.add_argument("--rate", type=float, default=25.0, help="supervisor rate, Hz")
+    p.set_defaults(func=cmd_formation_start)
+    common(fo.add_parser("stop", help="stop the running supervisor (followers hold)"),
+           vehicle=False).set_defaults(func=cmd_formation_stop)
 
     mi = sub.add_parser("mission", help="mission protocol").add_subparsers(dest="mission_cmd", required=True)
     p = common(mi.add_parser("upload", help="upload a .plan or waypoint list"))

@@ -65,6 +65,7 @@ class SwarmSpec:
     home: Optional[tuple[float, float, float]] = None   # onboard --home (lat, lon, alt AMSL)
     serial_daq: bool = False     # DAQ links over pseudo-terminal serial lines (protocol/ptybridge.py)
     vehicle_type: str = "quad"   # or "fixedwing"
+    formation_path: Optional[str] = None   # recorded for `gcs swarm status`
 
 
 class Swarm:
@@ -192,6 +193,7 @@ class Swarm:
               "onboard": [p.pid for p in self.onboard] + [p.pid for p in self.bridges],
               "vehicles": self.spec.vehicles,
               "port_offset": self.spec.port_offset, "lockstep": self.spec.lockstep,
+              "formation": os.path.abspath(self.spec.formation_path) if self.spec.formation_path else None,
               "started": time.time()}
         with open(state_path(self.spec.port_offset), "w") as f:
             json.dump(st, f)

@@ -53,6 +53,14 @@ class VehicleView:
     texts: list[str] = field(default_factory=list)
     messages: int = 0
     heartbeats: int = 0
+    target: Optional[tuple[float, float, float]] = None   # POSITION_TARGET_LOCAL_NED, ENU
+    t_wall: Optional[float] = None                        # monotonic time of the last position
+
+    @property
+    def tracking_error(self) -> Optional[float]:
+        if self.target is None or math.isnan(self.p[0]):
+            return None
+        return math.dist(self.p, self.target)
 
     @property
     def mode(self) -> Optional[FlightMode]:
@@ -74,6 +82,9 @@ class VehicleView:
             self.p = frames.ned_to_enu((msg.x, msg.y, msg.z))
             self.v = frames.ned_to_enu((msg.vx, msg.vy, msg.vz))
             self.t_boot_s = msg.time_boot_ms * 1e-3
+            self.t_wall = time.monotonic()
+        elif t == "POSITION_TARGET_LOCAL_NED":
+            self.target = frames.ned_to_enu((msg.x, msg.y, msg.z))
         elif t == "ATTITUDE":
             self.euler = frames.euler_from_ned(msg.roll, msg.pitch, msg.yaw)
         elif t == "EXTENDED_SYS_STATE":
