@@ -86,6 +86,20 @@ def _spec_from(args, vehicles: int) -> SwarmSpec:
 
 # --- fly / demo ---------------------------------------------------------------------------------
 
+def _save_formation(f) -> str:
+    """Write a generated formation as a file, so status and the supervisor find it."""
+    path = os.path.join(tempfile.mkdtemp(prefix="qball-formation-"), f"{f.name}.toml")
+    lines = [f'[formation]\nname = "{f.name}"\ndimension = {f.dimension}\n']
+    for m in f.members:
+        lines.append(f'[[vehicle]]\nid = {m.id}\nrole = "{m.role}"\n')
+    for e in f.edges:
+        lines.append(f"[[edge]]\nfrom = {e.follower}\nto = {e.neighbour}\n"
+                     f"offset = [{', '.join(repr(x) for x in e.offset)}]\n")
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines))
+    return path
+
+
 def _write_spawn_world(f, vehicle_type: str) -> str:
     """A sitl world file placing the vehicles in the formation's shape."""
     z0 = 100.0 if vehicle_type == "fixedwing" else 0.0
@@ -204,7 +218,9 @@ def cmd_swarm_launch(args) -> int:
             if args.formation and len(f.members) != args.vehicles:
                 raise CliError(f"--vehicles {args.vehicles} but {args.formation} has {len(f.members)}")
             spec.world = _write_spawn_world(f, args.type)
-            spec.formation_path = args.formation
+            spec.formation_path = args.formation or _save_formation(f)
+            spec.roles = [m.role for m in f.members]
+    spec.bus_swarm = "default"   # every vehicle publishes its state on the zenoh bus
     swarm = Swarm(spec)
     stop = []
     signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
@@ -213,6 +229,8 @@ def cmd_swarm_launch(args) -> int:
     p = swarm.ports
     print(f"swarm of {args.vehicles} on {'lockstep' if args.lockstep else 'real time'} sitl "
           f"(seed {args.seed}); Ctrl-C or 'gcs swarm stop' ends it")
+    print(f"zenoh swarm bus: swarm {spec.bus_swarm!r}, connect to {p.bus_endpoint} "
+          f"(python -m protocol.bus watch --connect {p.bus_endpoint} --swarm {spec.bus_swarm})")
     print(f"{'vehicle':>7} {'sysid':>5}  {'MAVSDK/API (udpin)':<20} {'QGC/GCS':<24} {'DAQ':<8}")
     for i in range(args.vehicles):
         print(f"{i:>7} {i + 1:>5}  udpin://0.0.0.0:{p.api_remote(i):<6}   "
@@ -267,12 +285,20 @@ def cmd_status(args) -> int:
 def cmd_formation_start(args) -> int:
     from gcs import formation as F
     from gcs.swarmops import formation_start
+    rec = _recorded_swarm(args.port_offset)
+    path = args.file or rec.get("formation")
     try:
-        f = F.load(args.file)
+        if path:
+            f = F.load(path)
+        elif rec.get("vehicles", 0) >= 4:
+            f = F.default(rec["vehicles"], spacing_m=2.0)   # what `swarm launch --vehicles N` spawned
+        else:
+            raise CliError("no formation file given and no swarm of 4 or more vehicles recorded")
     except F.FormationError as exc:
         raise CliError(str(exc)) from None
     try:
-        return formation_start(f, PortPlan(offset=args.port_offset), args.altitude, args.rate)
+        swarm = _recorded_swarm(args.port_offset).get("bus_swarm")
+        return formation_start(f, PortPlan(offset=args.port_offset), args.altitude, args.rate, swarm)
     except RuntimeError as exc:
         raise CliError(str(exc), 3) from None
 
@@ -420,9 +446,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     fo = sub.add_parser("formation", help="leader-follower formation supervisor (real time)")
     fo = fo.add_subparsers(dest="formation_cmd", required=True)
-    p = common(fo.add_parser("start", help="take off, engage the followers, supervise until stopped"),
-               vehicle=False)
-    p.add_argument("file", help="formation TOML")
+    p = common(fo.add_parser("start", help="take off, engage the followers, supervise until stopped "
+                                          "(states from the zenoh swarm bus)"), vehicle=False)
+    p.add_argument("file", nargs="?", help="formation TOML (default: the swarm's own)")
     p.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude, m")
     p.add_argument("--rate", type=float, default=25.0, help="supervisor rate, Hz")
     p.set_defaults(func=cmd_formation_start)

@@ -66,6 +66,8 @@ class SwarmSpec:
     serial_daq: bool = False     # DAQ links over pseudo-terminal serial lines (protocol/ptybridge.py)
     vehicle_type: str = "quad"   # or "fixedwing"
     formation_path: Optional[str] = None   # recorded for `gcs swarm status`
+    bus_swarm: Optional[str] = None        # publish states on the zenoh bus under this swarm name
+    roles: Optional[list[str]] = None      # formation role of each vehicle (published with the state)
 
 
 class Swarm:
@@ -118,6 +120,10 @@ class Swarm:
             cmd += ["--param", p]
         if s.home is not None:
             cmd += ["--home", ",".join(repr(float(x)) for x in s.home)]
+        if s.bus_swarm:
+            cmd += ["--bus", self.ports.bus_endpoint, "--bus-swarm", s.bus_swarm]
+        if s.roles:
+            cmd += ["--role", s.roles[i]]
         return cmd
 
     def _spawn(self, cmd: list[str], name: str) -> subprocess.Popen:
@@ -194,6 +200,7 @@ class Swarm:
               "vehicles": self.spec.vehicles,
               "port_offset": self.spec.port_offset, "lockstep": self.spec.lockstep,
               "formation": os.path.abspath(self.spec.formation_path) if self.spec.formation_path else None,
+              "bus_swarm": self.spec.bus_swarm,
               "started": time.time()}
         with open(state_path(self.spec.port_offset), "w") as f:
             json.dump(st, f)

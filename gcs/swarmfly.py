@@ -4,8 +4,10 @@ The leader flies the mission (uploaded to it over the mission protocol, flown by
 own navigator); the ground station's formation supervisor (gcs/supervisor.py) gives
 every follower its desired position (5.12)-(5.14) from the vehicles' current states,
 as SET_POSITION_TARGET_LOCAL_NED in Offboard mode, once per lockstep tick -- inside the
-barrier, so the run repeats exactly for a seed. States come from the vehicles'
-telemetry (flushed at every tick).
+barrier, so the run repeats exactly for a seed. The states come from the zenoh swarm
+bus (protocol/bus.py): every vehicle publishes its estimate there at 50 Hz of sensor
+time, and at each tick the supervisor waits for every vehicle's sample of that exact
+time (``StateCache.wait_for_time``) -- deterministic whatever the delivery timing.
 
 Sequence: all vehicles arm and take off together where they were spawned (the
 formation's shape about the leader), settle, the followers enter Offboard, the leader
@@ -37,6 +39,7 @@ from protocol import mission as mp
 from protocol import params
 from protocol.mission import MissionItem
 from protocol.modes import FlightMode
+from protocol.ports import PortPlan
 
 M = mavlink
 SWARM_TICK_HZ = 25.0
@@ -71,6 +74,8 @@ class FormationFlight:
     follow_err: dict = field(default_factory=dict)          # follower -> [|p - target|]
     times: list[float] = field(default_factory=list)
 
+    cache: object = None                                     # protocol.bus.StateCache; None: telemetry
+
     def __post_init__(self) -> None:
         self.sup = FormationSupervisor(self.formation)
         self.wps = waypoint_positions(self.items, self.home)
@@ -88,6 +93,7 @@ class FormationFlight:
 
     def on_tick(self, tick: Tick, sessions: list[VehicleSession]) -> None:
         t = tick.t
+        self._tick = tick
         self.sessions = sessions
         by_id = {s.sysid: s for s in sessions}
         leader = by_id[self.formation.leader]
@@ -159,8 +165,14 @@ class FormationFlight:
             elif el > 60:
                 self._fail("not every vehicle landed within 60 s")
 
+    def _states(self, tick: Tick, sessions) -> dict:
+        if self.cache is None:
+            return {s.sysid: (s.view.p, s.view.v) for s in sessions if not math.isnan(s.view.p[0])}
+        got = self.cache.wait_for_time(self.formation.ids, tick.t_ns // 1000, timeout=10.0)
+        return {i: (st.p, st.v) for i, st in got.items()}
+
     def _supervise(self, t: float, sessions, followers, record: bool = False) -> None:
-        states = {s.sysid: (s.view.p, s.view.v) for s in sessions if not math.isnan(s.view.p[0])}
+        states = self._states(self._tick, sessions)
         targets = self.sup.update(states)
         for s in followers:
             if s.sysid in targets:
@@ -195,11 +207,17 @@ def fly_formation(items: list[MissionItem], home: Home, formation: Formation, sp
     spec.world = world_path
     wps = waypoint_positions(items, home)
     alt = wps[0][1][2] if wps else 1.0
-    script = FormationFlight(formation, items, home, alt)
+    from protocol.bus import BusError, SwarmBus
+    spec.bus_swarm = f"fly{os.getpid()}x{spec.port_offset}"
+    spec.roles = [m.role for m in formation.members]
+    bus = SwarmBus(spec.bus_swarm, listen=[PortPlan(offset=spec.port_offset).bus_endpoint])
+    script = FormationFlight(formation, items, home, alt, cache=bus.state_cache(sysids=formation.ids))
     try:
         res = lockstep.run(spec, script, tick_timeout_s)
-    except lockstep.LockstepError as exc:
+    except (lockstep.LockstepError, BusError) as exc:
         raise FlightError(str(exc)) from None
+    finally:
+        bus.close()
     edges = [(e.follower, e.neighbour) for e in formation.edges]
     ee = np.array([[abs(row[k]) for k in edges] for row in script.edge_err]) if script.edge_err \
         else np.zeros((0, len(edges)))

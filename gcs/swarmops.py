@@ -123,6 +123,7 @@ class LiveSupervisor:
     altitude_m: float = 1.0
     rate_hz: float = 25.0
     stale_s: float = 0.5
+    bus_swarm: Optional[str] = None     # read states from the zenoh bus (else from telemetry)
 
     def run(self, stop: list, log=print) -> dict:
         f = self.formation
@@ -133,7 +134,13 @@ class LiveSupervisor:
             raise RuntimeError(f"vehicle(s) {missing} do not answer; is the swarm running?")
         sup = FormationSupervisor(f)
         followers = [by_id[m.id] for m in f.members if m.role != "leader"]
-        stats = {"ticks": 0, "stale_ticks": 0, "late_ticks": 0}
+        stats = {"ticks": 0, "stale_ticks": 0, "late_ticks": 0, "source": "telemetry"}
+        bus = cache = None
+        if self.bus_swarm:
+            from protocol.bus import SwarmBus
+            bus = SwarmBus(self.bus_swarm, listen=[self.ports.bus_endpoint])
+            cache = bus.state_cache(sysids=f.ids)
+            stats["source"] = "zenoh bus"
         try:
             for s in sessions:
                 s.drain()
@@ -158,20 +165,30 @@ class LiveSupervisor:
                     for s in sessions:
                         s.conn.heartbeat()
                     last_hb = now
-                fresh = {s.sysid: (s.view.p, s.view.v) for s in sessions
-                         if s.view.t_wall is not None and now - s.view.t_wall < self.stale_s}
+                if cache is not None:
+                    fresh = {}
+                    for i in f.ids:
+                        c = cache.latest(i)
+                        if c is not None and now - c.recv_time < self.stale_s:
+                            fresh[i] = (c.state.p, c.state.v)
+                else:
+                    fresh = {s.sysid: (s.view.p, s.view.v) for s in sessions
+                             if s.view.t_wall is not None and now - s.view.t_wall < self.stale_s}
                 targets = sup.update(fresh)
                 if sup.stale:
                     stats["stale_ticks"] += 1
                 for s in followers:
                     if s.sysid in targets:
                         send_target(s, targets[s.sysid])
-                if not engaged and all(x.view.landed_state == M.MAV_LANDED_STATE_IN_AIR for x in sessions):
-                    for s in followers:
-                        s.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                            *FlightMode.OFFBOARD.value)
-                    engaged = True
-                    log("followers in Offboard: formation engaged")
+                ready = all(x.view.landed_state == M.MAV_LANDED_STATE_IN_AIR for x in sessions) \
+                    and all(s.sysid in targets and s.sysid not in sup.stale for s in followers)
+                if not engaged and ready:
+                    # setpoints are flowing to every follower: Offboard will be accepted
+                    results = [s.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                   *FlightMode.OFFBOARD.value) for s in followers]
+                    if all(r == M.MAV_RESULT_ACCEPTED for r in results):
+                        engaged = True
+                        log("followers in Offboard: formation engaged")
                 stats["ticks"] += 1
                 t_next += period
                 time.sleep(max(0.0, t_next - time.monotonic()))
@@ -184,10 +201,13 @@ class LiveSupervisor:
                     pass
             for s in sessions:
                 s.close()
+            if bus is not None:
+                bus.close()
         return stats
 
 
-def formation_start(formation: Formation, ports: PortPlan, altitude_m: float, rate_hz: float) -> int:
+def formation_start(formation: Formation, ports: PortPlan, altitude_m: float, rate_hz: float,
+                    bus_swarm: Optional[str] = None) -> int:
     path = formation_state_path(ports.offset)
     with open(path, "w") as fh:
         json.dump({"pid": os.getpid(), "formation": formation.name}, fh)
@@ -195,14 +215,15 @@ def formation_start(formation: Formation, ports: PortPlan, altitude_m: float, ra
     signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
     signal.signal(signal.SIGINT, lambda *a: stop.append(1))
     try:
-        stats = LiveSupervisor(formation, ports, altitude_m, rate_hz).run(stop)
+        stats = LiveSupervisor(formation, ports, altitude_m, rate_hz, bus_swarm=bus_swarm).run(stop)
     finally:
         try:
             os.unlink(path)
         except FileNotFoundError:
             pass
     print(f"formation stopped after {stats['ticks']} ticks ({stats['late_ticks']} late, "
-          f"{stats['stale_ticks']} with a missing state); followers holding")
+          f"{stats['stale_ticks']} with a missing state; states from the {stats['source']}); "
+          "followers holding")
     return 0
 
 

@@ -58,6 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--port-offset", type=int, default=0)
     ap.add_argument("--no-gcs-links", action="store_true", help="no ground-station links (DAQ only)")
     ap.add_argument("--log", help="write the high-rate flight log (.qlog) here")
+    ap.add_argument("--bus", metavar="ENDPOINT", help="publish the state on the zenoh swarm bus via this peer "
+                    "(e.g. tcp/127.0.0.1:7447)")
+    ap.add_argument("--bus-swarm", default="default", help="swarm name on the bus")
+    ap.add_argument("--bus-hz", type=float, default=50.0, help="state publication rate, Hz (default 50)")
+    ap.add_argument("--role", default="none", help="formation role published with the state")
     ap.add_argument("--home", default="43.4723,-80.5449,330.0", help="home LAT,LON,ALT_AMSL")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="set a parameter at start (repeatable)")
@@ -108,6 +113,25 @@ class OnboardProcess:
                                                   "params": self.vparams.snapshot()},
                                        terms) if args.log else None
         self._stop = False
+        self.bus = self.bus_pub = None
+        if args.bus:
+            from protocol.bus import SwarmBus
+            self.bus = SwarmBus(args.bus_swarm, connect=[args.bus])
+            self.bus_pub = self.bus.publisher(self.sysid, auto_seq=True)
+            self._bus_period_us = int(round(1e6 / args.bus_hz))
+
+    def _publish_state(self, rec) -> None:
+        """On the bus at sensor times that are multiples of the period, so a lockstep
+        supervisor ticking at a divisor of the rate always finds the sample of its tick."""
+        from protocol.bus import VehicleState
+        if rec.frame.time_usec % self._bus_period_us:
+            return
+        e, c = rec.est, self.pipeline.commander
+        try:
+            self.bus_pub.put(VehicleState(self.sysid, rec.frame.time_usec, e.p, e.v, e.euler,
+                                          c.mode.custom_mode, c.armed, self.args.role))
+        except ValueError as exc:   # a non-finite estimate: never publish it
+            log.warning("state not published: %s", exc)
 
     def _build_pipeline(self):
         vp = self.vparams
@@ -176,6 +200,8 @@ class OnboardProcess:
                     last_hb = now
         if self.recorder is not None:
             self.recorder.close()
+        if self.bus is not None:
+            self.bus.close()
         return 0
 
     def _frames(self):
@@ -210,6 +236,8 @@ class OnboardProcess:
             if self.recorder is not None:
                 c = self.pipeline.commander
                 self.recorder.write(rec, c.armed, c.mode.custom_mode, c.nav.task, c.nav.current)
+            if self.bus_pub is not None:
+                self._publish_state(rec)
         return got
 
 

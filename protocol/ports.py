@@ -9,7 +9,7 @@ Vehicle i (0-based, MAVLink system id i+1):
 * exchanges its DAQ/HIL frames with the sitl on 4560+i (the sitl binds it).
 
 The sitl's lockstep clock (ticks for the ground station, see sitl/host.py) is on
-4555. ``offset`` shifts every port by the same amount so that two independent
+4555; the zenoh swarm bus's ground-station peer listens on 7447. ``offset`` shifts every port by the same amount so that two independent
 stacks (e.g. tests running beside a live swarm) never collide.
 """
 
@@ -45,6 +45,15 @@ class PortPlan:
     @property
     def clock(self) -> int:
         return 4555 + self.offset
+
+    @property
+    def bus(self) -> int:
+        """The zenoh swarm bus: the ground station's peer listens here (protocol/bus.py)."""
+        return 7447 + self.offset
+
+    @property
+    def bus_endpoint(self) -> str:
+        return f"tcp/{self.host}:{self.bus}"
 
     # URLs ------------------------------------------------------------------
     def daq_url_sitl(self, i: int) -> str:
