@@ -133,6 +133,7 @@ def cmd_fly(args) -> int:
     except FlightError as exc:
         raise CliError(f"flight failed: {exc}", 1) from None
     out["mission"] = plan.source
+    out.pop("series", None)
     if args.json:
         print(json.dumps(out))
     elif "vehicles" in out:

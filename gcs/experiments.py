@@ -199,7 +199,51 @@ def ch6_fixedwing(scn: Scenario, data: dict[str, CaseData], out_dir: str):
     return metrics, claims, _figures(scn, data, out_dir, fixedwing=True)
 
 
+# --- Chapters 5 and 6: formations ---------------------------------------------------------------
+
+def formation_metrics(scn: Scenario, results: dict, out_dir: str, form):
+    """Edge errors |d_ij - d*_ij| per case and edge: max, max over the first ``transient_s``,
+    rms after it; claims: after the transient every edge within ``tolerance`` of d*, and
+    (when both are flown) AMC's first-transient errors below ALQC's."""
+    T = float(scn.settings.get("transient_s", 50.0))
+    tol = float(scn.settings.get("tolerance", 0.05))
+    dstar = {f"{e.follower}-{e.neighbour}": e.distance for e in form.edges}
+    metrics: dict = {}
+    claims: dict = {}
+    for name, r in results.items():
+        t = np.asarray(r["series"]["t"])
+        late, early = t >= T, t < T
+        worst_rel = 0.0
+        per_edge = {}
+        for edge, errs in r["series"]["edge_errors"].items():
+            e = np.abs(np.asarray(errs))
+            per_edge[edge] = {
+                "edge_error_max_m": float(e.max()),
+                "edge_error_max_first_transient_m": float(e[early].max()) if early.any() else None,
+                "edge_error_rms_after_transient_m": float(np.sqrt(np.mean(e[late] ** 2))) if late.any() else None,
+                "edge_error_max_after_transient_m": float(e[late].max()) if late.any() else None,
+                "d_star_m": dstar[edge]}
+            if late.any():
+                worst_rel = max(worst_rel, float(e[late].max()) / dstar[edge])
+        metrics[f"edges_{name}"] = per_edge
+        metrics[f"edge_error_max_m_{name}"] = max(v["edge_error_max_m"] for v in per_edge.values())
+        metrics[f"edge_error_max_first_{int(T)}s_m_{name}"] = max(
+            (v["edge_error_max_first_transient_m"] or 0.0) for v in per_edge.values())
+        rms_after = [v["edge_error_rms_after_transient_m"] for v in per_edge.values()
+                     if v["edge_error_rms_after_transient_m"] is not None]
+        metrics[f"edge_error_rms_after_{int(T)}s_m_{name}"] = float(np.sqrt(np.mean(np.square(rms_after)))) if rms_after else None
+        metrics[f"worst_relative_edge_error_after_{int(T)}s_{name}"] = worst_rel
+        claims[f"edges_within_{int(tol * 100)}pct_after_{int(T)}s_{name}"] = bool(late.any()) and worst_rel < tol
+    if "alqc" in results and "amc" in results:
+        a = metrics[f"edge_error_max_first_{int(T)}s_m_alqc"]
+        m = metrics[f"edge_error_max_first_{int(T)}s_m_amc"]
+        claims[f"amc_first_{int(T)}s_errors_below_alqc"] = m < a
+    return metrics, claims, []
+
+
 EXPERIMENTS: dict[str, Callable] = {
+    "ch5_formation": formation_metrics,
+    "ch6_formation": formation_metrics,
     "ch6_fixedwing": ch6_fixedwing,
     "ch3_attitude": ch3_attitude,
     "ch4_spiral": ch4_spiral,

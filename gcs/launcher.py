@@ -67,6 +67,7 @@ class SwarmSpec:
     vehicle_type: str = "quad"   # or "fixedwing"
     formation_path: Optional[str] = None   # recorded for `gcs swarm status`
     bus_swarm: Optional[str] = None        # publish states on the zenoh bus under this swarm name
+    bus_hz: float = 50.0                   # state publication rate on the bus, Hz of sensor time
     roles: Optional[list[str]] = None      # formation role of each vehicle (published with the state)
 
 
@@ -121,7 +122,7 @@ class Swarm:
         if s.home is not None:
             cmd += ["--home", ",".join(repr(float(x)) for x in s.home)]
         if s.bus_swarm:
-            cmd += ["--bus", self.ports.bus_endpoint, "--bus-swarm", s.bus_swarm]
+            cmd += ["--bus", self.ports.bus_endpoint, "--bus-swarm", s.bus_swarm, "--bus-hz", repr(s.bus_hz)]
         if s.roles:
             cmd += ["--role", s.roles[i]]
         return cmd

@@ -72,6 +72,8 @@ class Scenario:
     cases: list[Case]
     settings: dict
     vehicle_type: str = "quad"
+    formation: Optional[str] = None      # a formation file: every case flies the whole formation
+    leader: dict = field(default_factory=dict)   # formation scenarios: how the leader is driven
 
 
 def _num(v: Any, key: str) -> float:
@@ -124,9 +126,22 @@ def load_scenario(path: str) -> Scenario:
             raise ScenarioError("no [[case]] given")
         if len({c.name for c in cases}) != len(cases):
             raise ScenarioError("case names must be unique")
+        form = head.get("formation")
+        if form is not None:
+            from gcs import formation as F
+            base = os.path.dirname(os.path.abspath(path))
+            cand = [form, os.path.join(base, form), os.path.join(base, "..", form)]
+            form = next((c for c in cand if os.path.exists(c)), form)
+            try:
+                F.load(form)
+            except F.FormationError as exc:
+                raise ScenarioError(f"scenario.formation: {exc}") from None
+        leader = doc.get("leader", {})
+        if form is not None and leader.get("drive") not in ("algorithm1", "trajectory"):
+            raise ScenarioError("leader.drive must be 'algorithm1' (waypoints from the reference) or 'trajectory'")
         return Scenario(path, head.get("name", os.path.splitext(os.path.basename(path))[0]), typ,
                         head.get("description", ""), dur, int(head.get("seed", 0)), start,
-                        doc.get("world", {}), ref, cases, doc.get("settings", {}), vtype)
+                        doc.get("world", {}), ref, cases, doc.get("settings", {}), vtype, form, leader)
     except ScenarioError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
 
@@ -329,6 +344,8 @@ def run_scenario(scn: Scenario, out_dir: Optional[str] = None, seed: Optional[in
     seed = scn.seed if seed is None else seed
     runs, data = {}, {}
     t0 = time.monotonic()
+    if scn.formation is not None:
+        return _run_formation_scenario(scn, out_dir, seed, port_offset, t0)
     for k, case in enumerate(scn.cases):
         r = fly_case(scn, case, os.path.join(out_dir, case.name), seed, port_offset)
         runs[case.name] = r
@@ -343,4 +360,47 @@ def run_scenario(scn: Scenario, out_dir: Optional[str] = None, seed: Optional[in
                      for n, r in runs.items()},
             "tlog": [r["tlog"] for r in runs.values()],
             "flight_logs": [r["flight_log"] for r in runs.values()],
+            "wall_time_s": time.monotonic() - t0}
+
+
+def _run_formation_scenario(scn: Scenario, out_dir: str, seed: int, port_offset: int, t0: float) -> dict:
+    """Every case flies the whole formation (all vehicles with the case's controller)."""
+    from gcs import formation as F
+    from gcs.experiments import EXPERIMENTS
+    from gcs.missions import DEFAULT_HOME
+    from gcs.supervisor import Target
+    from gcs.swarmfly import FlightError, fly_formation
+    form = F.load(scn.formation)
+    ref = scn.reference
+    lead = scn.leader
+    results, failed = {}, {}
+    for case in scn.cases:
+        kw = {}
+        if lead["drive"] == "algorithm1":
+            ts = float(lead.get("ts_s", 0.05))
+            n = int(round(scn.duration_s / ts)) + 1
+            kw["waypoints"] = [ref.sample(k * ts)[0] for k in range(n)]
+            kw["tick_hz"] = 1.0 / ts          # Algorithm 1 advances at most one waypoint per instant
+        else:
+            kw["leader_ref"] = lambda t, r=ref: Target(*[tuple(x) for x in r.sample(t)[:2]])
+        spec = SwarmSpec(seed=seed, port_offset=port_offset, controller=case.controller,
+                         attitude_filter=case.attitude_filter, log_dir=os.path.join(out_dir, case.name),
+                         onboard_params=[f"{k}={v!r}" for k, v in case.params.items()],
+                         vehicle_type=scn.vehicle_type)
+        try:
+            results[case.name] = fly_formation([], DEFAULT_HOME, form, spec, duration_s=scn.duration_s,
+                                               altitude_m=scn.start[2], world=_merge(scn.world, case.world), **kw)
+        except FlightError as exc:
+            failed[case.name] = str(exc)
+            continue
+        if results[case.name]["error"]:
+            failed[case.name] = results[case.name]["error"]
+    metrics, claims, figures = (EXPERIMENTS[scn.type](scn, results, out_dir, form) if not failed else ({}, {}, []))
+    return {"scenario": scn.name, "type": scn.type, "passed": bool(claims) and all(claims.values()) and not failed,
+            "metrics": metrics, "claims": claims, "figures": figures, "failed_cases": failed, "seed": seed,
+            "duration_s": scn.duration_s, "out_dir": out_dir,
+            "logs": {n: {"flight_logs": r["flight_logs"], "truth_log": r["truth_log"], "tlog": r["tlog"]}
+                     for n, r in results.items()},
+            "tlog": [r["tlog"] for r in results.values()],
+            "flight_logs": [p for r in results.values() for p in r["flight_logs"]],
             "wall_time_s": time.monotonic() - t0}

@@ -72,12 +72,24 @@ class FormationFlight:
     edge_err: list[dict] = field(default_factory=list)      # per tick: edge -> |d - d*|
     track_err: list[float] = field(default_factory=list)    # leader, cross-track vs the path
     follow_err: dict = field(default_factory=dict)          # follower -> [|p - target|]
-    times: list[float] = field(default_factory=list)
+    times: list[float] = field(default_factory=list)        # since the formation flight began
+    positions: list[dict] = field(default_factory=list)     # per tick: sysid -> position
 
     cache: object = None                                     # protocol.bus.StateCache; None: telemetry
+    bus_period_us: int = 20_000                              # vehicles publish at multiples of this
+    # scenario flights (instead of the leader's uploaded mission): the leader in Offboard too,
+    # driven by Algorithm 1 over ``waypoints`` or by ``leader_ref(t) -> Target``, for ``duration_s``
+    waypoints: Optional[list] = None
+    leader_ref: Optional[object] = None
+    duration_s: Optional[float] = None
+    airborne: bool = False                                   # fixed wing: no takeoff or landing
+
+    @property
+    def scripted(self) -> bool:
+        return self.duration_s is not None
 
     def __post_init__(self) -> None:
-        self.sup = FormationSupervisor(self.formation)
+        self.sup = FormationSupervisor(self.formation, waypoints=self.waypoints or ())
         self.wps = waypoint_positions(self.items, self.home)
         lead_spawn = self.formation.spawns()[self.formation.leader]
         self.path = [(lead_spawn[0], lead_spawn[1], 0.0), (lead_spawn[0], lead_spawn[1], self.altitude_m)] \
@@ -110,12 +122,14 @@ class FormationFlight:
             elif el > 30:
                 self._fail("not every vehicle reported healthy sensors")
         elif ph == "upload":
-            try:
-                mp.upload(leader.conn, self.items)
-            except mp.MissionError as exc:
-                return self._fail(f"leader refused the mission: {exc}")
-            for s in sessions:
-                params.set(s.conn, "MIS_TAKEOFF_ALT", self.altitude_m)
+            if not self.scripted:
+                try:
+                    mp.upload(leader.conn, self.items)
+                except mp.MissionError as exc:
+                    return self._fail(f"leader refused the mission: {exc}")
+            if not self.airborne:
+                for s in sessions:
+                    params.set(s.conn, "MIS_TAKEOFF_ALT", self.altitude_m)
             self._to("arm", t)
         elif ph == "arm":
             for s in sessions:
@@ -123,6 +137,8 @@ class FormationFlight:
                     if el > 10:
                         return self._fail(f"vehicle {s.sysid} refused to arm")
                     return
+            if self.airborne:
+                return self._to("settle", t)
             for s in sessions:
                 r = s.conn.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
                 if r != M.MAV_RESULT_ACCEPTED:
@@ -135,20 +151,26 @@ class FormationFlight:
             elif el > 40:
                 self._fail("not every vehicle reached the formation altitude")
         elif ph == "settle":
-            self._supervise(t, sessions, followers)
+            self._supervise(t, sessions, followers, leader=leader)
             if el >= SETTLE_S:
-                for s in followers:
+                engage = followers + ([leader] if self.scripted else [])
+                for s in engage:
                     r = s.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                             *FlightMode.OFFBOARD.value)
                     if r != M.MAV_RESULT_ACCEPTED:
                         return self._fail(f"vehicle {s.sysid} refused Offboard ({r})")
-                if leader.conn.command_long(M.MAV_CMD_MISSION_START, 0, 0) != M.MAV_RESULT_ACCEPTED:
+                if not self.scripted and leader.conn.command_long(M.MAV_CMD_MISSION_START, 0, 0) != M.MAV_RESULT_ACCEPTED:
                     return self._fail("the leader refused to start its mission")
                 self.t_start = t
                 self._to("fly", t)
         elif ph == "fly":
-            self._supervise(t, sessions, followers, record=True)
-            if self.last_seq in leader.view.reached:
+            self._supervise(t, sessions, followers, leader=leader, record=True)
+            if self.scripted:
+                if el >= self.duration_s:
+                    self.t_end = t
+                    self._to("done", t) if self.airborne else self._to("land", t)
+                    self.done = self.airborne
+            elif self.last_seq in leader.view.reached:
                 self.t_end = t
                 self._to("land", t)
             elif el > self.mission_timeout_s:
@@ -168,19 +190,27 @@ class FormationFlight:
     def _states(self, tick: Tick, sessions) -> dict:
         if self.cache is None:
             return {s.sysid: (s.view.p, s.view.v) for s in sessions if not math.isnan(s.view.p[0])}
-        got = self.cache.wait_for_time(self.formation.ids, tick.t_ns // 1000, timeout=10.0)
+        # the newest publication at or before the tick (ticks need not fall on bus periods)
+        t_us = tick.t_ns // 1000
+        got = self.cache.wait_for_time(self.formation.ids, t_us - t_us % self.bus_period_us, timeout=10.0)
         return {i: (st.p, st.v) for i, st in got.items()}
 
-    def _supervise(self, t: float, sessions, followers, record: bool = False) -> None:
+    def _supervise(self, t: float, sessions, followers, leader=None, record: bool = False) -> None:
         states = self._states(self._tick, sessions)
         targets = self.sup.update(states)
+        if self.leader_ref is not None:   # the leader tracks the pre-defined trajectory (6.6)
+            tr = self.t_start if self.t_start is not None else t
+            targets[self.formation.leader] = self.leader_ref(t - tr)
+        if self.scripted and leader is not None and self.formation.leader in targets:
+            send_target(leader, targets[self.formation.leader])
         for s in followers:
             if s.sysid in targets:
                 send_target(s, targets[s.sysid])
         if not record:
             return
         pos = {i: np.asarray(st[0]) for i, st in states.items()}
-        self.times.append(t)
+        self.times.append(t - self.t_start)
+        self.positions.append({i: tuple(float(x) for x in p) for i, p in pos.items()})
         self.edge_err.append(edge_errors(self.formation, pos))
         self.track_err.append(distance_to_path(states[self.formation.leader][0], self.path))
         for s in followers:
@@ -190,9 +220,15 @@ class FormationFlight:
 
 
 def fly_formation(items: list[MissionItem], home: Home, formation: Formation, spec: SwarmSpec,
-                  tick_timeout_s: float = 30.0) -> dict:
+                  tick_timeout_s: float = 30.0, *, waypoints=None, leader_ref=None,
+                  duration_s: Optional[float] = None, altitude_m: Optional[float] = None,
+                  world: Optional[dict] = None, tick_hz: float = SWARM_TICK_HZ) -> dict:
+    """One formation flight. Default: the leader flies ``items``. Scenario flights give
+    ``waypoints`` (Algorithm 1) or ``leader_ref`` and a ``duration_s`` instead; ``world``
+    adds sitl world settings (true parameters, ...) to the formation's spawns. The result
+    carries the per-tick series under ``series`` (times from the formation's start)."""
     spec.vehicles = len(formation.members)
-    spec.tick_hz = SWARM_TICK_HZ
+    spec.tick_hz = tick_hz
     spec.home = tuple(home)
     if spec.log_dir is None:
         spec.log_dir = tempfile.mkdtemp(prefix="qball-swarm-")
@@ -202,16 +238,21 @@ def fly_formation(items: list[MissionItem], home: Home, formation: Formation, sp
     world_path = os.path.join(spec.log_dir, "world.json")
     os.makedirs(spec.log_dir, exist_ok=True)
     import json
+    w = dict(world or {})
+    w["vehicle"] = [{"spawn": list(spawns[i + 1])} for i in range(spec.vehicles)]
     with open(world_path, "w") as fh:
-        json.dump({"vehicle": [{"spawn": list(spawns[i + 1])} for i in range(spec.vehicles)]}, fh)
+        json.dump(w, fh)
     spec.world = world_path
     wps = waypoint_positions(items, home)
-    alt = wps[0][1][2] if wps else 1.0
+    alt = altitude_m if altitude_m is not None else (wps[0][1][2] if wps else 1.0)
     from protocol.bus import BusError, SwarmBus
     spec.bus_swarm = f"fly{os.getpid()}x{spec.port_offset}"
     spec.roles = [m.role for m in formation.members]
     bus = SwarmBus(spec.bus_swarm, listen=[PortPlan(offset=spec.port_offset).bus_endpoint])
-    script = FormationFlight(formation, items, home, alt, cache=bus.state_cache(sysids=formation.ids))
+    script = FormationFlight(formation, items, home, alt, cache=bus.state_cache(sysids=formation.ids),
+                             bus_period_us=int(round(1e6 / spec.bus_hz)),
+                             waypoints=waypoints, leader_ref=leader_ref, duration_s=duration_s,
+                             airborne=spec.vehicle_type == "fixedwing")
     try:
         res = lockstep.run(spec, script, tick_timeout_s)
     except (lockstep.LockstepError, BusError) as exc:
@@ -257,4 +298,7 @@ def fly_formation(items: list[MissionItem], home: Home, formation: Formation, sp
     out["seed"] = spec.seed
     out["controller"] = spec.controller
     out["formation"] = formation.name
+    out["series"] = {"t": script.times,
+                     "edge_errors": {f"{a}-{b}": [float(row[(a, b)]) for row in script.edge_err] for a, b in edges},
+                     "positions": script.positions}
     return out

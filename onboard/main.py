@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import selectors
 import signal
 import sys
@@ -254,6 +255,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not 1 <= args.sysid <= 250:
         log.error("--sysid must be in 1..250")
+        return 2
+    if not (math.isfinite(args.bus_hz) and args.bus_hz > 0) or round(1e6 / args.bus_hz) % 5000:
+        # states go out on sensor frames (every 5 ms): the period must be a whole number of them
+        log.error("--bus-hz must divide the 200 Hz sensor rate (200, 100, 50, 40, 25, ...), got %g", args.bus_hz)
         return 2
     try:
         proc = OnboardProcess(args)
