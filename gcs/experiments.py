@@ -238,7 +238,29 @@ def formation_metrics(scn: Scenario, results: dict, out_dir: str, form):
         a = metrics[f"edge_error_max_first_{int(T)}s_m_alqc"]
         m = metrics[f"edge_error_max_first_{int(T)}s_m_amc"]
         claims[f"amc_first_{int(T)}s_errors_below_alqc"] = m < a
-    return metrics, claims, []
+    return metrics, claims, _formation_figures(results, out_dir, form)
+
+
+def _formation_figures(results: dict, out_dir: str, form) -> list[str]:
+    """Per case: the vehicles' paths (Figs 5.6/5.7/6.7) and d_ij(t) against d*_ij (5.8/5.9/6.8)."""
+    from gcs import plots
+    figs = []
+    for name, r in results.items():
+        t = np.asarray(r["series"]["t"])
+        pos = r["series"]["positions"]
+        if not len(t):
+            continue
+        tracks = {f"V{i}": {"actual": np.array([row[i] for row in pos if i in row])} for i in form.ids}
+        plot = plots.plot_paths_2d if form.dimension == 2 else plots.plot_trajectory_3d
+        figs.append(plot(os.path.join(out_dir, f"{name}_paths.png"), tracks, title=f"{name}: formation paths"))
+        dist, dstar = {}, {}
+        for e in form.edges:
+            d = [math.dist(row[e.follower], row[e.neighbour]) for row in pos]
+            dist[(e.follower, e.neighbour)] = (t, np.asarray(d))
+            dstar[(e.follower, e.neighbour)] = e.distance
+        figs.append(plots.plot_formation_distances(os.path.join(out_dir, f"{name}_distances.png"),
+                                                   dist, dstar, title=f"{name}: formation distances"))
+    return figs
 
 
 EXPERIMENTS: dict[str, Callable] = {

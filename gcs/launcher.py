@@ -163,13 +163,25 @@ class Swarm:
         return ([self.sitl] if self.sitl else []) + self.onboard + self.bridges
 
     def dead(self) -> list[str]:
-        """Names of processes that have exited."""
+        """Processes that have exited, each with its exit code and last stderr line."""
         out = []
         if self.sitl and self.sitl.poll() is not None:
-            out.append(f"sitl (exit {self.sitl.returncode})")
-        out += [f"onboard {i + 1} (exit {p.returncode})" for i, p in enumerate(self.onboard)
-                if p.poll() is not None]
+            out.append(f"sitl (exit {self.sitl.returncode}{self._last_words('sitl')})")
+        out += [f"onboard {i + 1} (exit {p.returncode}{self._last_words(f'onboard{i + 1}')})"
+                for i, p in enumerate(self.onboard) if p.poll() is not None]
         return out
+
+    def _last_words(self, name: str) -> str:
+        if not self.spec.log_dir:
+            return ""
+        try:
+            with open(os.path.join(self.spec.log_dir, f"{name}.stderr"), "rb") as fh:
+                fh.seek(0, os.SEEK_END)
+                fh.seek(max(0, fh.tell() - 400))
+                lines = fh.read().decode("utf-8", "replace").strip().splitlines()
+        except OSError:
+            return ""
+        return f": {lines[-1].strip()}" if lines else ""
 
     def stop(self, timeout: float = 5.0) -> None:
         """SIGTERM everyone (vehicles first, then the sitl), SIGKILL stragglers."""

@@ -194,6 +194,35 @@ def plot_trajectory_3d(out_path: str, tracks: Mapping[str, Mapping[str, Any]],
         return _save(fig, out_path)
 
 
+def plot_paths_2d(out_path: str, tracks: Mapping[str, Mapping[str, Any]],
+                  title: str = "Lateral paths", unit: str = "m") -> str:
+    """Figs 6.2/6.7: planar paths (p_x, p_y), equal axes; ``tracks`` as for
+    :func:`plot_trajectory_3d`."""
+    with matplotlib.rc_context(STYLE):
+        fig = _figure((7.0, 6.0))
+        ax = fig.add_subplot()
+        colors = STYLE["axes.prop_cycle"].by_key()["color"]
+        for i, (label, tr) in enumerate(tracks.items()):
+            c = colors[i % len(colors)]
+            act, des = tr.get("actual"), tr.get("desired")
+            if des is not None and len(des):
+                des = _cols(des, 2)
+                ax.plot(des[:, 0], des[:, 1], linestyle="--", color=c, alpha=0.65, linewidth=0.9,
+                        label=tr.get("desired_label", f"{label} desired"))
+            if act is not None and len(act):
+                act = _cols(act, 2)
+                ax.plot(act[:, 0], act[:, 1], linestyle="-", color=c,
+                        label=tr.get("actual_label", f"{label} actual"))
+                ax.scatter([act[0, 0]], [act[0, 1]], marker="o", color=c, s=14)
+                ax.scatter([act[-1, 0]], [act[-1, 1]], marker="x", color=c, s=18)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(rf"$p_x$ [{unit}]")
+        ax.set_ylabel(rf"$p_y$ [{unit}]")
+        ax.legend(loc="upper left")
+        ax.set_title(title + "  (o start, x end)")
+        return _save(fig, out_path)
+
+
 def plot_position_tracking(out_path: str, t, p, p_d, t_d=None, title: str = "Position tracking",
                            axes: Sequence[str] = AXES, unit: str = "m",
                            actual_label: str = "actual", desired_label: str = "desired") -> str:

@@ -44,7 +44,7 @@ def draw(scn, data: dict, out_dir: str, ppb: bool = False, attitude: bool = Fals
     if fixedwing:
         for d in cases:
             pd = np.array([scn.reference.sample(t)[0] for t in d.t])
-            figs.append(plots.plot_trajectory_3d(
+            figs.append(plots.plot_paths_2d(
                 os.path.join(out_dir, f"surveillance_path_{d.name}.png"),
                 {d.label: {"actual": d.p, "desired": pd}}, "Spiral surveillance (Fig. 6.2)"))
             figs.append(plots.plot_time_series(

@@ -68,3 +68,13 @@ def test_a_bad_scenario_file_is_refused_by_key(tmp_path):
     bad.write_text('[scenario]\ntype = "ch4_spiral"\nduration_s = -1\n[reference]\nkind = "spiral"\n')
     p = subprocess.run([sys.executable, "-m", "gcs.cli", "run", str(bad)], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "scenario.duration_s" in p.stderr
+
+
+def test_ch6_three_aircraft_hold_the_formation(tmp_path):
+    r = run("ch6_formation", tmp_path, 240)
+    m = r["metrics"]
+    assert r["failed_cases"] == {} and r["passed"], m
+    assert m["edge_error_max_first_60s_m_lqt"] > 30.0       # the initial shape really is off
+    assert m["worst_relative_edge_error_after_60s_lqt"] < 0.15
+    assert m["edge_error_rms_after_60s_m_lqt"] < 10.0
+    assert all(os.path.exists(f) for f in r["figures"]) and len(r["figures"]) == 2
