@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.control.alqc import (FLY_Q, TABLE_5_1, THESIS_Q, THESIS_R, ALQCController,
+from onboard.control.alqc import (FLY_Q, TABLE51_Q, TABLE_5_1, THESIS_Q, THESIS_R, ALQCController,
                                   Chapter5Gains, GainTable, attitude_model, lqr_gain)
 from onboard.control.amc import (BUMP_A_583, BUMP_B_583, SUBSETS_583, AMCController, AMCDesign,
                                  MixingStabilityError, bump, closed_loop_poly, hurwitz_matrix,
@@ -63,6 +63,24 @@ def test_table_51_is_not_reproduced_by_the_stated_weights():
     assert np.all(np.linalg.eigvals(A - Bm @ k[None, :]).real < 0)
 
 
+def test_table_51_is_reproduced_by_q51_on_the_thrust_state_realisation_at_the_bump_centres():
+    """Q = diag(10, 100, 0, 22000), R = 30000 on x = [int e, e, phi-dot, T/K] (x4 = T/K, B =
+    [0,0,0,b]') at theta^h = a^h (5, 12, ..., 75) gives every printed gain to 1e-7. So the
+    thesis computed Table 5.1 with these weights, on the thrust state, at the bump centres."""
+    comp = np.array([lqr_gain(a, TABLE51_Q, THESIS_R, SK, B, "tau") for a in BUMP_A_583])
+    rel = np.abs(comp / np.array(TABLE_5_1) - 1.0)
+    print(f"\nTable 5.1 vs LQR(Q = diag{TABLE51_Q}, tau realisation, theta = a^h): max rel. err {rel.max():.1e}")
+    assert rel.max() < 1e-6
+    # at the (5.39) midpoints only Omega^1 (7.5) and Omega^11 (73.5) differ
+    mid = np.array([lqr_gain(m, TABLE51_Q, THESIS_R, SK, B, "tau") for m in MIDS])
+    rel_mid = np.abs(mid / np.array(TABLE_5_1) - 1.0).max(axis=1)
+    assert rel_mid[0] > 0.05 and rel_mid[-1] > 0.005 and rel_mid[1:-1].max() < 1e-6
+    # and not on (5.10) as printed (varsigma state)
+    with pytest.raises(Exception):
+        bad = [lqr_gain(a, TABLE51_Q, THESIS_R, SK, B, "varsigma") for a in BUMP_A_583]
+        assert np.abs(np.array(bad) / np.array(TABLE_5_1) - 1.0).max() < 1e-3
+
+
 def cascade_max_re(K, th_design, th_true, realization, kp=0.7, kd=0.4, T=0.05):
     """x axis: p'' = g theta, (5.10) on the true theta with K designed at theta-hat, (5.15) PD."""
     n = 7   # p v xi ang rate tau lpf
@@ -105,7 +123,28 @@ def test_flight_weights_are_stable_in_cascade():
     assert FLY_Q == (THESIS_Q[0], THESIS_Q[2], THESIS_Q[1], THESIS_Q[3])
 
 
-@pytest.mark.parametrize("design", ["fly", "thesis"])
+def test_table_51_design_with_the_printed_pd_is_unstable_and_the_pd_used_is_stable():
+    """Linearised cascade (small-angle (5.1)-(5.2), (5.15) with its LPF, attitude loop on the
+    true theta with K designed at theta-hat, motor lag)."""
+    K = lambda th: lqr_gain(th, TABLE51_Q, THESIS_R, SK, B, "tau")
+    # the thesis's own pair: unstable at the true theta* = 33.3 of 5.8 (matched), and more so
+    # while theta-hat = 5 (the LS start), and for every heavier vehicle
+    assert cascade_max_re(K(33.3), 33.3, 33.3, "tau") > 0.02
+    assert cascade_max_re(K(5.0), 5.0, 33.3, "tau") > 0.2
+    assert all(cascade_max_re(K(th), th, th, "tau") > 0 for th in (5, 12, 19, 26))
+    # used: the chapter-3 PD (0.2, 0.25): stable for every theta-hat in [5, 77] (under- and
+    # over-estimates) on every vehicle with J within -23 % / +30 % of nominal
+    g = Chapter5Gains()
+    assert (g.pos.kp_rad_per_m, g.pos.kd_rad_s_per_m) == (0.2, 0.25)
+    worst = max(cascade_max_re(K(h), h, th, "tau", kp=0.2, kd=0.25)
+                for th in (25.6, 27.8, 30.3, 33.3, 43.3) for h in np.linspace(5, 77, 13))
+    print(f"\nPD (0.2, 0.25) on the Table 5.1 loop: slowest cascade mode {worst:.3f} 1/s")
+    assert worst < -0.15
+    # while the printed PD fails somewhere in that set
+    assert max(cascade_max_re(K(h), h, 33.3, "tau") for h in np.linspace(5, 77, 13)) > 0.2
+
+
+@pytest.mark.parametrize("design", ["table51", "fly", "thesis"])
 def test_gain_table_matches_scipy_over_the_range(design):
     g = Chapter5Gains(design=design)
     tab = GainTable(5.0, 77.0, g.Q, g.R, SK, B, g.realization, step=g.table_step)
@@ -156,21 +195,27 @@ def test_hurwitz_matrix_and_bialas_segment_test():
     assert all(abs(e.imag) < 1e-9 and e.real > 0 for e in ev2)
 
 
-def test_amc_design_passes_550_and_candidates_use_the_midpoints():
+def test_amc_design_passes_550_and_candidates_are_table_51():
     d = AMCDesign(NOM, Chapter5Gains())
-    assert d.theta_o == MIDS
+    assert d.theta_o == [float(a) for a in BUMP_A_583]
+    assert np.abs(np.array(d.K) / np.array(TABLE_5_1) - 1).max() < 1e-6     # the printed table
     assert len(d.report) == 5 * (len(SUBSETS_583) - 1)
     assert all(r.bialas_ok and r.all_real_positive for r in d.report)     # eig(W) in (0, inf)
-    for h, th in enumerate(MIDS):
-        assert np.allclose(d.K[h], lqr_gain(th, FLY_Q, THESIS_R, SK, B, "tau"))
     K, kap = d.gain(33.0)                 # inside Omega^5 only -> K^5
     assert kap[4] == 1.0 and np.allclose(K, d.K[4])
     K, kap = d.gain(16.0)                 # overlap of Omega^2 and Omega^3 -> convex combination
     assert 0 < kap[1] < 1 and kap[1] + kap[2] == pytest.approx(1.0)
     assert np.allclose(K, kap[1] * np.array(d.K[1]) + kap[2] * np.array(d.K[2]))
-    # the printed weights also pass Bialas' condition (eigenvalues ~1, one near-real pair)
+    # (5.39)'s midpoints are available and also pass; so do the former and the printed weights
+    dm = AMCDesign(NOM, Chapter5Gains(), design_at="midpoints")
+    assert dm.theta_o == MIDS and all(r.bialas_ok for r in dm.report)
+    for h, th in enumerate(MIDS):
+        assert np.allclose(dm.K[h], lqr_gain(th, TABLE51_Q, THESIS_R, SK, B, "tau"))
+    assert all(r.bialas_ok and r.all_real_positive for r in AMCDesign(NOM, Chapter5Gains(design="fly")).report)
     dt = AMCDesign(NOM, Chapter5Gains(design="thesis"))
     assert all(r.bialas_ok for r in dt.report)
+    with pytest.raises(ValueError):
+        AMCDesign(NOM, Chapter5Gains(), design_at="centre")
 
 
 def test_a_candidate_set_that_fails_550_is_refused_naming_the_pair():
@@ -215,17 +260,43 @@ def _step(t):
 
 @pytest.mark.parametrize("name", ["alqc", "amc"])
 def test_flights(name):
-    c = CONTROLLERS[name][1](NOM)
+    # the plant starts in a steady hover, so the identifier's filters at rest are exact from
+    # t = 0 and the warm-up (meant for starts mid-motion and ground contacts) is not needed;
+    # with it, the step at 1 s falls in the warm-up and theta-hat learns from its tail only
+    c = CONTROLLERS[name][1](NOM, {"ls_warmup_s": 0.0})
     log = fly(c, _step, 20.0)
     t, s, cmd, r = log[-1]
     assert math.dist(s["p"], r.p) < 0.02
     assert abs(s["euler"][2] - 0.3) < 0.01
     th = [x[2].terms["th_phi"] for x in log] + [x[2].terms["th_theta"] for x in log]
     assert min(th) >= CH5_LS.lower and max(th) <= CH5_LS.upper
-    assert cmd.terms["th_theta"] > 15.0           # moved from 5 towards theta* = 25.6
+    assert abs(cmd.terms["th_theta"] - 25.6) < 0.05 * 25.6    # from 5 to theta* = 25.6
+    assert abs(cmd.terms["th_phi"] - 25.6) < 0.05 * 25.6
     if name == "amc":
         kap = [v for k, v in cmd.terms.items() if k.startswith("kappa_phi_")]
         assert len(kap) == 11 and sum(kap) == pytest.approx(1.0)
+
+
+def test_fourth_state_from_the_actuator_model_is_the_true_thrust_state():
+    """x4 = T/K from the applied input through (2.4) (``x4_source="model"``): exact up to the
+    initialisation; the estimator's T/K (Kalman state) is not used by default."""
+    c2 = ALQCController(NOM)
+    assert c2.g.x4_source == "model" and c2.g.design == "table51"
+    worst = 0.0
+    plant = QballPlant([TRUE])
+    plant.set_state(0, p=(0, 0, 1.0), hover=True)
+    u_prev = (0.0, 0.0, 0.0, 0.0)
+    for k in range(1000):
+        s = plant.state(0)
+        est = Estimate(t=k * 0.005, p=s["p"], v=s["v"], euler=s["euler"], rates=s["w"],
+                       thrust_att=(0.0, 0.0, 0.0), thrust_z=s["T_z"] / 120.0, u_prev=u_prev,
+                       on_ground=False)
+        cmd = c2.update(est, _step(k * 0.005))
+        worst = max(worst, abs(c2.roll.tau_m - s["T_att"][0] / 120.0))
+        pwm, _ = mix(cmd.u)
+        u_prev = effective_inputs(pwm)
+        plant.step([pwm], 0.005)
+    assert worst < 1e-9          # T/K is reconstructed exactly while the estimate says 0
 
 
 def test_registration():
@@ -234,3 +305,7 @@ def test_registration():
     assert c.g.Q == THESIS_Q and c.g.pos.kp_rad_per_m == 0.1
     assert isinstance(CONTROLLERS["amc"][1](NOM), AMCController)
     assert isinstance(CONTROLLERS["alqc"][1](NOM), ALQCController)
+    for bad in ({"design": "nope"}, {"x4_source": "kf"}):
+        for name in ("alqc", "amc"):
+            with pytest.raises(ValueError):
+                CONTROLLERS[name][1](NOM, bad)

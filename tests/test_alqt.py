@@ -234,3 +234,14 @@ def test_registration_and_gain_overrides():
     cmd = c.update(Estimate(t=0.0, on_ground=True), Reference())
     assert math.isclose(cmd.u[3], NOM.hover_pwm)         # hover feed-forward, level
     assert alqt_mod.DT_NOMINAL == 0.005
+
+
+def test_ls_defaults_and_the_printed_set():
+    """(3.23): 3.8.2's settings except P0, set by the Kalman-Bucy rule (docs, chapter 3); the
+    printed set stays available; warm-up 4/lambda after liftoff (ls_identification)."""
+    from onboard.control.ls_identification import CH3_LS, CH3_LS_PRINTED
+    g = ALQTGains()
+    assert g.ls == CH3_LS and math.isclose(g.ls.P0, 39 ** 2 / 3 / 1.5e-6)
+    assert g.ls_warmup_s == 4.0 / g.ls.lam_radps
+    c = CONTROLLERS["alqt"][1](NOM, {"ls": CH3_LS_PRINTED, "ls_warmup_s": 0.5})
+    assert c.roll.ls.ls.p.P0 == 1e5 and c.roll.ls.warmup_s == 0.5

@@ -6,20 +6,57 @@ import random
 
 from scipy.integrate import solve_ivp
 
-from onboard.control.ls_identification import (CH3_LS, CH4_LS, CH5_LS, AngleInertiaLS,
-                                               AttitudeLS3, DiscreteFilter, LSParams,
-                                               RateInertiaLS, ScalarLS, VectorLS)
+from onboard.control.ls_identification import (CH3_LS, CH3_LS_PRINTED, CH4_LS, CH5_LS,
+                                               CH5_LS_PRINTED, EQ_NOISE_INTENSITY,
+                                               AngleInertiaLS, AttitudeLS3, DiscreteFilter,
+                                               LSParams, RateInertiaLS, ScalarLS, VectorLS,
+                                               _poly, prior_covariance)
 
 H = 0.005
 L, K, B = 0.2, 120.0, 15.0
 
 
 def test_presets_are_the_thesis_values():
-    assert (CH3_LS.theta0, CH3_LS.P0, CH3_LS.beta, CH3_LS.lower, CH3_LS.upper) == ((10.0,), 1e5, 0.001, 10, 49)
+    P3, P5 = CH3_LS_PRINTED, CH5_LS_PRINTED
+    assert (P3.theta0, P3.P0, P3.beta, P3.lower, P3.upper) == ((10.0,), 1e5, 0.001, 10, 49)
     assert (CH4_LS.theta0, CH4_LS.P0, CH4_LS.beta) == ((-0.75, -0.5, 0.05), 1e5, 0.001)
-    assert (CH5_LS.theta0, CH5_LS.P0, CH5_LS.beta, CH5_LS.lower, CH5_LS.upper) == ((5.0,), 1e5, 0.1, 5, 77)
+    assert (P5.theta0, P5.P0, P5.beta, P5.lower, P5.upper) == ((5.0,), 1e5, 0.1, 5, 77)
     # Remark 3.6.1: J0 = 2/(lower + upper) ~ 0.03
-    assert math.isclose(2 / (CH3_LS.lower + CH3_LS.upper), 0.0339, rel_tol=1e-2)
+    assert math.isclose(2 / (P3.lower + P3.upper), 0.0339, rel_tol=1e-2)
+    # the defaults differ from the print only in P0, set by the Kalman-Bucy rule with the
+    # noise of 5.8.2: N = Var(w) T_s = 0.0003 * 0.005
+    assert math.isclose(EQ_NOISE_INTENSITY, 1.5e-6)
+    for d, p in ((CH3_LS, P3), (CH5_LS, P5)):
+        assert d == LSParams(p.theta0, d.P0, p.beta, p.lower, p.upper, p.proj_index, p.alpha_n,
+                             p.lam_radps, p.p_max)
+    assert math.isclose(CH3_LS.P0, 39 ** 2 / 3 / 1.5e-6) and math.isclose(CH5_LS.P0, 72 ** 2 / 3 / 1.5e-6)
+
+
+def test_prior_covariance_is_the_prior_mean_square_error_over_the_noise_intensity():
+    # theta* uniform on [lower, upper]: E[(theta* - theta0)^2] by quadrature
+    for lo, hi, th0 in ((10, 49, 10), (5, 77, 5), (5, 77, 41), (10, 49, 30)):
+        n = 200001
+        grid = [lo + (hi - lo) * k / (n - 1) for k in range(n)]
+        mse = sum((g - th0) ** 2 for g in grid) / n
+        assert math.isclose(prior_covariance(lo, hi, th0, 2.0), mse / 2.0, rel_tol=1e-4)
+
+
+def test_ls_is_the_kalman_bucy_posterior_of_theta():
+    """beta = 0, m = 1: P^-1 theta-hat and P^-1 integrate z Phi and Phi^2 exactly, i.e.
+    theta-hat = (theta0/P0 + sum g z Phi) / (1/P0 + sum g Phi^2): the posterior mean of theta
+    with prior variance N P0 and white equation error of intensity N (any N)."""
+    p = LSParams(theta0=(10.0,), P0=3e3, beta=0.0, lower=-1e9, upper=1e9, alpha_n=1e-12)
+    ls = ScalarLS(p)
+    rng = random.Random(1)
+    a, b = p.theta0[0] / p.P0, 1.0 / p.P0
+    for k in range(3000):
+        phi = 0.01 * math.sin(0.01 * k) + 0.003 * rng.gauss(0, 1)
+        z = 30.0 * phi + 0.01 * rng.gauss(0, 1)
+        ls.update(z, phi, H)
+        g = H / (1.0 + p.alpha_n * phi * phi)
+        a, b = a + g * z * phi, b + g * phi * phi
+    assert math.isclose(ls.theta, a / b, rel_tol=1e-9)
+    assert math.isclose(ls.P, 1.0 / b, rel_tol=1e-9)
 
 
 def test_zoh_filter_is_exact_for_held_inputs_and_foh_for_ramps():
@@ -191,3 +228,74 @@ def test_tf2ss_matches_scipy():
                      ([1.0, 0.0, 0.0], [1.0, 4.0, 4.0]), ([30.0], [1.0, 19.0, 124.0, 60.0])):
         for x, y in zip(tf2ss(num, den), sig.tf2ss(num, den)):
             assert np.allclose(x, y)
+
+
+def test_settle_puts_filters_in_their_ramp_steady_state():
+    lam = 2.0
+    f = DiscreteFilter([1.0, 0.0, 0.0], _poly([-lam, -lam]), H, "foh")   # z of (5.18)
+    assert f.settle(0.1, 0.3) == 0.0
+    for k in range(1, 200):                      # the ramp continues: z stays exactly 0
+        assert abs(f.step(0.1 + 0.3 * k * H, H)) < 1e-12
+    g = DiscreteFilter([1.0, 0.0], [1.0, lam], H, "foh")                 # z of (3.22)
+    assert g.settle(0.4) == 0.0 and abs(g.step(0.4, H)) < 1e-15
+    q = DiscreteFilter([30.0], _poly([-lam, -15.0]), H, "zoh")
+    assert math.isclose(q.settle(0.002), 30.0 * 0.002 / (lam * 15.0))   # DC gain times u0
+
+
+def _moving_start(th_true, T, t0=3.0):
+    """A plant already in motion: data from t0 on (the identifier starts mid-flight)."""
+    data = _simulate(th_true, T + t0, lambda x, u: [x[1], 2 * L * K * th_true * x[2], -B * x[2] + B * u])
+    return data[int(t0 / H):]
+
+
+def test_warmup_removes_the_start_up_term_that_a_large_p0_would_learn():
+    th_true = 30.0
+    data = _moving_start(th_true, 6.0)
+    cold = RateInertiaLS(2 * L * K, B, CH3_LS, warmup_s=0.0)
+    warm = RateInertiaLS(2 * L * K, B, CH3_LS)              # default 4/lambda = 2 s
+    assert warm.warmup_s == 2.0
+    ec, ew = [], []
+    for k, (u, x) in enumerate(data):
+        cold.update(x[1], u, H)
+        warm.update(x[1], u, H)
+        assert warm.adapting == (k * H >= 2.0 - 1e-9) or abs(k * H - 2.0) < 2 * H
+        if k * H >= 2.5:
+            ec.append(abs(cold.theta - th_true))
+            ew.append(abs(warm.theta - th_true))
+    assert max(ew) < 0.01 * th_true                          # clean after the warm-up
+    assert max(ec) > 5 * max(ew)                             # without it the start-up term persists
+    a5 = AngleInertiaLS(2 * L * K, B, CH5_LS)
+    assert a5.warmup_s == 3.0                                # 6/lambda for (5.18)
+
+
+def test_reset_restarts_the_estimate_and_keeps_the_filters_restart_clears_them():
+    ls = AngleInertiaLS(2 * L * K, B, CH5_LS_PRINTED, warmup_s=0.1)
+    data = _moving_start(33.0, 4.0, t0=0.0)
+    for u, x in data:
+        ls.update(x[0], u, H, rate=x[1])
+    fz, fp = list(ls.fz.x), list(ls.fphi.x)
+    assert ls.theta != CH5_LS_PRINTED.theta0[0]
+    ls.reset()
+    assert ls.theta == CH5_LS_PRINTED.theta0[0] and ls.ls.P == CH5_LS_PRINTED.P0
+    assert ls.fz.x == fz and ls.fphi.x == fp and ls.adapting
+    ls.restart()
+    assert ls.fz.x == [0.0, 0.0] and ls.fphi.x == [0.0, 0.0, 0.0] and not ls.adapting
+    # a ground contact (adapt=False) re-arms the warm-up
+    w = RateInertiaLS(2 * L * K, B, CH3_LS, warmup_s=0.5)
+    for k in range(200):
+        w.update(0.0, 0.0, H)
+    assert w.adapting
+    w.update(0.0, 0.0, H, adapt=False)
+    assert not w.adapting
+
+
+def test_identifier_recovers_from_a_garbage_sample():
+    th_true = 30.0
+    data = _moving_start(th_true, 20.0, t0=0.0)
+    ls = RateInertiaLS(2 * L * K, B, CH3_LS)
+    for k, (u, x) in enumerate(data):
+        rate = float("nan") if k == 1000 else (float("inf") if k == 1500 else x[1])
+        v = ls.update(rate, u, H)
+        assert math.isfinite(v) and 10.0 <= v <= 49.0
+        assert all(math.isfinite(s) for s in ls.fz.x + ls.fphi.x)
+    assert abs(ls.theta - th_true) < 0.02 * th_true

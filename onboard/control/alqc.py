@@ -11,23 +11,31 @@ the yaw channel's B would be 4 K_psi b/J_psi = 6000 s^-3 per PWM, not the sigma 
 varsigma = phi-ddot = sigma K theta T/K is the fictitious state. The nominal LQR (5.20)-(5.24)
 gives K_c(theta); ALQC (5.26) applies K_c(theta-hat) with theta-hat from the LS (5.19).
 
-Findings (tests/test_alqc_amc.py, docs/controllers.md):
+Findings (tests/test_alqc_amc.py, tests/test_adaptive_in_pipeline.py, docs/controllers.md):
 
-* Table 5.1 is not reproduced by the stated Q = diag(150, 0, 20000, 25), R = 30000 on (5.10):
-  e.g. k1 = sqrt(Q11/R) = 0.0707 for every theta, printed 0.01826 (= sqrt(10/R)).
-* With that Q the optimal attitude loop is very slow (dominant poles -0.21 +- 0.21j rad/s: the
-  weight sits on the rate, none on the angle) and the cascade with the reference-angle PD
-  (5.15) K_P = 0.7, K_D = 0.4 is unstable for every theta in [5, 77] (linearised cascade
-  (5.1)-(5.2) small angle + (5.10) + (5.15)). It is stable only for PD gains too small to fly.
-* Nearest stable choice, our default for flight: the printed diagonal with the e / phi-dot
-  weights exchanged, Q = diag(150, 20000, 0, 25), and the fourth state taken as the thrust
-  state T/K in PWM units (the state the estimator provides, independent of theta-hat), i.e.
-  the realisation A[2,3] = sigma K theta, B = [0,0,0,b]' (similar to (5.10) by
-  varsigma = sigma K theta T/K). In the varsigma realisation the weight 25 on varsigma^2
-  (rad^2/s^4) dominates and the cascade is still unstable; on (T/K)^2 it is negligible.
-  Attitude poles then ~ -13 +- 20j, -26, -0.09 at theta = 25.6; the PD cascade is stable for
-  every matched theta in [5, 77] and for every under-estimate theta-hat <= theta*.
-  ``design="thesis"`` keeps the printed weights and (5.10) literally (for comparison runs).
+* Table 5.1 is not reproduced by the stated Q = diag(150, 0, 20000, 25), R = 30000 on (5.10)
+  (k1 = sqrt(Q11/R) = 0.0707 for every theta, printed 0.01826 = sqrt(10/R)). It *is*
+  reproduced, every entry to 1e-7, by Q = diag(10, 100, 0, 22000), R = 30000 on the
+  thrust-state realisation x4 = T/K (A[2,3] = sigma K theta, B = [0,0,0,b]', similar to (5.10)
+  by varsigma = sigma K theta T/K) at theta = a^h, the bump centres (5, 12, ..., 75). That is
+  the design the thesis computed: ``design="table51"``, the default (TABLE51_Q). Its attitude
+  loop is moderate (poles -20.0, -5.6 +- 6.1j, -0.32 at theta = 33) and its gains hardly
+  depend on theta (k2 0.0665 .. 0.0605 over [5, 77]).
+* With the (5.15) PD K_P = 0.7, K_D = 0.4 of 5.8.3 on top, the linearised cascade is unstable
+  at the true theta* = 33.3 of 5.8 (+0.045 1/s) and more so with theta-hat = 5 (+0.21 1/s);
+  in the pipeline it limit-cycles at +-0.5 rad. Used instead: the chapter-3 PD (0.2, 0.25),
+  stable for every theta-hat in [5, 77] on every vehicle with J within -23 % / +30 % of
+  nominal (slowest mode -0.19 1/s).
+* The previous default ``design="fly"`` (Q = diag(150, 20000, 0, 25), stable in the linear
+  cascade with (0.7, 0.4)) closes a ~25 rad/s attitude loop (k2 = 0.82 PWM/rad, 13x Table 5.1)
+  that the estimated attitude cannot support (~70 ms lag in manoeuvres, 0.014 rad noise in
+  hover): in the pipeline it turns the vehicle over, even with theta-hat frozen at theta*
+  (in the takeoff hover, ~5 s after the motors start). Kept for comparison, as is
+  ``design="thesis"`` (printed Q on (5.10) literally).
+* x4 = T/K is taken from the actuator model (2.4) driven by the applied input
+  (``x4_source="model"``, exact: b and K are known, u is known) rather than from the Kalman
+  filter's third state, which with Q_K = 1e-3 is a differentiated gyro (its error, 3e-3 PWM
+  rms in hover, exceeds the signal); the estimate's T/K tripled the control's total variation.
 
 No ARE is solved per step: ``GainTable`` precomputes K_c on a uniform theta grid with dK/dtheta
 (central difference of scipy's ARE) and evaluates a cubic Hermite interpolant, ~2 us.
@@ -52,7 +60,9 @@ from sitl.qball import QballParams
 
 THESIS_Q = (150.0, 0.0, 20000.0, 25.0)   # 5.8.3, on [int e, e, phi-dot, varsigma]
 THESIS_R = 30000.0
-FLY_Q = (150.0, 20000.0, 0.0, 25.0)      # nearest stable choice, on [int e, e, phi-dot, T/K]
+FLY_Q = (150.0, 20000.0, 0.0, 25.0)      # former default, on [int e, e, phi-dot, T/K]
+TABLE51_Q = (10.0, 100.0, 0.0, 22000.0)  # reproduces Table 5.1 exactly, on [int e, e, phi-dot, T/K]
+DESIGNS = {"table51": (TABLE51_Q, "tau"), "fly": (FLY_Q, "tau"), "thesis": (THESIS_Q, "varsigma")}
 TABLE_5_1 = (  # printed candidate gains (k1..k4) for Omega^1..Omega^11
     (0.018257418, 0.066549024, 0.029999841, 0.641136268),
     (0.018257418, 0.063712188, 0.019879852, 0.805576366),
@@ -135,24 +145,32 @@ class GainTable:
 class Chapter5Gains:
     """Section 5.8.3 values; see the module docstring for the attitude weights."""
 
-    design: str = "fly"                    # "fly": FLY_Q on the T/K realisation; "thesis": printed
+    design: str = "table51"                # key of DESIGNS: "table51" (Table 5.1), "fly", "thesis"
+    x4_source: str = "model"               # "model": T/K from u_applied by (2.4); "estimate": est.thrust_att
     R: float = THESIS_R
-    ls: LSParams = CH5_LS
+    ls: LSParams = CH5_LS                  # 5.8.3 values, P0 by the Kalman-Bucy rule (1.15e9)
+    ls_warmup_s: float = 3.0               # LS warm-up 6/lambda (ls_identification._InertiaLS)
     u_att_max: float = 0.025               # Remark 3.6.4
     int_limit_rad_s: float = 0.5           # |int(phi - phi_d)| bound (anti-windup; thesis silent)
     yaw_kp: float = 0.015
     yaw_kd: float = 0.004
     table_step: float = 0.5                # theta grid step of the ALQC gain table
-    pos: PositionPDGains = field(default_factory=lambda: PositionPDGains(0.7, 0.4))
+    # (5.15): 5.8.3 prints K_P = 0.7, K_D = 0.4, unstable on the Table 5.1 loop (see above)
+    pos: PositionPDGains = field(default_factory=lambda: PositionPDGains(0.2, 0.25))
     alt: AltitudePIDGains = field(default_factory=AltitudePIDGains)
+
+    def _design(self):
+        if self.design not in DESIGNS:
+            raise ValueError(f"design must be one of {', '.join(DESIGNS)}, got {self.design!r}")
+        return DESIGNS[self.design]
 
     @property
     def Q(self):
-        return FLY_Q if self.design == "fly" else THESIS_Q
+        return self._design()[0]
 
     @property
     def realization(self) -> str:
-        return "tau" if self.design == "fly" else "varsigma"
+        return self._design()[1]
 
 
 class Chapter5Axis:
@@ -163,19 +181,34 @@ class Chapter5Axis:
         self.real = gains.realization
         if not gains.ls.lower > 0:
             raise ValueError("theta = 1/J needs a positive lower bound")
-        self.ls = AngleInertiaLS(self.sK, params.motor_bandwidth_radps, gains.ls)
+        self.ls = AngleInertiaLS(self.sK, params.motor_bandwidth_radps, gains.ls,
+                                 warmup_s=gains.ls_warmup_s)
         self.gain_fn = gain_fn     # theta -> (K list, extra terms dict)
         self.umax = gains.u_att_max
         self.ilim = gains.int_limit_rad_s
+        self.b = params.motor_bandwidth_radps
+        self.x4_model = gains.x4_source == "model"
+        self._ed = (None, 0.0)
         self.reset()
 
     def reset(self) -> None:
         self.ls.reset()
         self.xi = 0.0
         self.last_u = 0.0
+        self.tau_m = None
 
     def update(self, ang, rate, tau, ang_d, u_applied, dt, airborne):
-        th = self.ls.update(ang, u_applied, dt, adapt=airborne)
+        th = self.ls.update(ang, u_applied, dt, adapt=airborne, rate=rate)
+        if self.tau_m is None:
+            self.tau_m = tau
+        elif dt > 0.0:
+            h, e_b = self._ed
+            if h != dt:
+                e_b = math.exp(-self.b * dt)
+                self._ed = (dt, e_b)
+            self.tau_m = e_b * self.tau_m + (1.0 - e_b) * u_applied
+        if self.x4_model:
+            tau = self.tau_m
         e = ang - ang_d
         # conditional integration: not on the ground, not while the output is saturated
         # in the direction the integral would push it further
@@ -197,6 +230,9 @@ class Chapter5Controller:
     name = "chapter5"
 
     def __init__(self, params: QballParams, gains: Chapter5Gains, gain_fn_factory):
+        gains._design()
+        if gains.x4_source not in ("model", "estimate"):
+            raise ValueError(f"x4_source must be 'model' or 'estimate', got {gains.x4_source!r}")
         self.params = params
         self.g = gains
         self.roll = Chapter5Axis(params, gains, gain_fn_factory(0))

@@ -24,6 +24,11 @@ P3 = c0 R/(a b^2), P5 = c1 R/(a b^2), P6 = (c2 - b) R/b^2, then P2, P1, P4 from 
 against scipy's ARE over the whole theta range, relative error ~1e-13) and costs a few
 microseconds, against ~0.5 ms for solve_continuous_are.
 
+theta-hat: ``RateInertiaLS`` (3.22)-(3.23) per axis with ``CH3_LS`` (ls_identification.py:
+the printed initial covariance P0 = 1e5 needs 3-14 min to bring theta-hat within 10 % with this
+vehicle's excitation; P0 by the Kalman-Bucy rule takes a few seconds) and a 2 s warm-up after
+liftoff.
+
 g-bar: since A's first column is zero and C = e1', g-bar = P-bar e1 z (lqt.py), i.e.
 g-bar = [P1, P2, P3]' phi_d and R^-1 B' g-bar = K1 phi_d: the law is
 u = -K1 (phi - phi_d) - K2 phi-dot - K3 T/K. The printed (3.36a)-(3.36b) do not reduce to
@@ -258,7 +263,10 @@ class ALQTGains:
 
     Q: float = 100.0                   # error weight of (3.6), rad^-2
     R: float = 30000.0                 # input weight of (3.6), PWM^-2
-    ls: LSParams = CH3_LS              # (3.23) parameters, theta = 1/J in 1/(kg m^2)
+    # (3.23) parameters, theta = 1/J in 1/(kg m^2): 3.8.2's values with P0 by the Kalman-Bucy
+    # rule (3.4e8); the printed P0 = 1e5 is CH3_LS_PRINTED (far too slow here, docs chapter 3)
+    ls: LSParams = CH3_LS
+    ls_warmup_s: float = 2.0           # LS warm-up 4/lambda (ls_identification._InertiaLS)
     u_att_max: float = 0.025           # Remark 3.6.4 limit, PWM
     yaw_kp: float = 0.015              # K_p,psi of 3.8.2
     yaw_kd: float = 0.004              # rate damping added to (3.37), see pid.yaw_law
@@ -282,7 +290,7 @@ class ALQTAxis:
         self.tol = gains.theta_tol
         if not gains.ls.lower > 0:
             raise ValueError("theta = 1/J needs a positive lower bound")
-        self.ls = RateInertiaLS(2.0 * self.l * self.K, self.b, gains.ls)
+        self.ls = RateInertiaLS(2.0 * self.l * self.K, self.b, gains.ls, warmup_s=gains.ls_warmup_s)
         self.reset()
 
     def reset(self) -> None:

@@ -1,7 +1,9 @@
 """AMC: adaptive mixing control of roll/pitch, (5.33)-(5.50), Section 5.8.3.
 
 * Candidate subsets Omega^h (5.34) of [5, 77] (n = 11) and, for each, the nominal LQR gain
-  K^h computed at theta^{ho} = the subset midpoint (5.39) (Lemma 5.7.3).
+  K^h computed at theta^{ho} = the bump centre a^h (default, ``design_at="bump_centres"``:
+  with the default design this reproduces Table 5.1 to 1e-7) or at the subset midpoint of
+  (5.39) (``design_at="midpoints"``; differs only for Omega^1, 7.5, and Omega^11, 73.5).
 * Bump functions (5.40)-(5.41) eta^h = exp(-1/(1 - rho_h^2)) for |rho_h| < 1,
   rho_h = (theta-hat - a^h)/b^h, a = {5, 12, ..., 75}, b = 5; weights (5.42)
   kappa^h = eta^h / sum eta (kappa^h = 0 outside Omega^h); control (5.43)
@@ -17,7 +19,9 @@
   positive here; both readings are checked and reported). A candidate set that fails raises
   ``MixingStabilityError`` naming the pair (h, h+1).
 
-The attitude weights and realisation are those of alqc.py (``design="fly"`` by default).
+The attitude weights and realisation are those of alqc.py (``design="table51"`` by default).
+With them the gains vary little over [5, 77], so AMC and ALQC fly alike: in the pipeline their
+control total variation differs by < 2 % (tests/test_adaptive_in_pipeline.py).
 """
 
 from __future__ import annotations
@@ -127,20 +131,30 @@ def check_mixing(gains, subsets, sigma_K, b, realization, n_theta: int = 5) -> l
 
 
 class AMCDesign:
-    """Candidate gains K^h at the subset midpoints, bump parameters, checked by (5.50)."""
+    """Candidate gains K^h (at the bump centres, i.e. Table 5.1, or at the (5.39) midpoints),
+    bump parameters, checked by (5.50)."""
 
     def __init__(self, params: QballParams, gains: Chapter5Gains, subsets=SUBSETS_583,
-                 bump_a=BUMP_A_583, bump_b=BUMP_B_583, candidate_gains=None):
-        """``candidate_gains`` replaces the computed K^h (e.g. Table 5.1, for checking)."""
+                 bump_a=BUMP_A_583, bump_b=BUMP_B_583, candidate_gains=None,
+                 design_at: str = "bump_centres"):
+        """``candidate_gains`` replaces the computed K^h (e.g. Table 5.1, for checking).
+        ``design_at``: where K^h is computed, "bump_centres" (theta^ho = a^h, where kappa^h = 1:
+        this reproduces Table 5.1) or "midpoints" ((5.39); differs only for Omega^1, 7.5 vs 5,
+        and Omega^11, 73.5 vs 75)."""
         if not (len(subsets) == len(bump_a)):
             raise ValueError("one bump per subset")
+        if design_at not in ("bump_centres", "midpoints"):
+            raise ValueError("design_at must be 'bump_centres' or 'midpoints'")
         self.subsets = tuple((float(lo), float(hi)) for lo, hi in subsets)
         self.a = tuple(float(v) for v in bump_a)
         self.b = tuple(float(bump_b) for _ in bump_a) if np.isscalar(bump_b) else tuple(bump_b)
         self.sK = 2.0 * params.arm_length_m * params.armature_gain_N
         self.bw = params.motor_bandwidth_radps
         self.real = gains.realization
-        self.theta_o = [0.5 * (lo + hi) for lo, hi in self.subsets]           # (5.39)
+        if design_at == "midpoints":
+            self.theta_o = [0.5 * (lo + hi) for lo, hi in self.subsets]       # (5.39)
+        else:
+            self.theta_o = list(self.a)                                       # Table 5.1
         if candidate_gains is None:
             self.K = [[float(v) for v in lqr_gain(t, gains.Q, gains.R, self.sK, self.bw, self.real)]
                       for t in self.theta_o]
@@ -169,9 +183,10 @@ class AMCController(Chapter5Controller):
     name = "amc"
 
     def __init__(self, params: QballParams = QballParams(), gains: Chapter5Gains | None = None,
-                 subsets=SUBSETS_583, bump_a=BUMP_A_583, bump_b=BUMP_B_583, candidate_gains=None):
+                 subsets=SUBSETS_583, bump_a=BUMP_A_583, bump_b=BUMP_B_583, candidate_gains=None,
+                 design_at: str = "bump_centres"):
         gains = gains or Chapter5Gains()
-        self.design = AMCDesign(params, gains, subsets, bump_a, bump_b, candidate_gains)
+        self.design = AMCDesign(params, gains, subsets, bump_a, bump_b, candidate_gains, design_at)
         n = len(self.design.subsets)
 
         def make(axis):

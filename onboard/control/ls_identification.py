@@ -38,6 +38,21 @@ Covariance bound (the thesis is silent): with forgetting and no excitation P gro
 e^{beta t}. As in [74, LS with forgetting and bounded P] P-dot is set to zero whenever the
 forgetting step would push the largest diagonal entry of P above ``p_max`` (default P0).
 
+Initial covariance (docs/controllers.md, chapters 3 and 5). For the scalar law the solution is
+explicit: d(P^-1 theta~)/dt = -beta P^-1 theta~, so (m ~ 1, no projection)
+    theta~(t) = theta~(0) / (1 + P0 int_0^t e^{beta s} Phi^2 ds):
+the speed is P0 times the regressor energy, and P0 is not unit-free (theta^2 / (z^2 s)).
+Read as a Kalman-Bucy filter (beta = 0, m = 1; tested exactly), P0 = E[theta~(0)^2] / N with
+N the equation-error intensity: ``prior_covariance``. The printed P0 = 1e5 of 3.8.2/5.8.3 with
+this vehicle's excitation (Phi ~ 6e-4 in the chapter-3 experiment) gives P0 int Phi^2 ~ 2 after
+60 s; the defaults CH3_LS / CH5_LS keep every printed value except P0, set by that rule from
+the thesis's own noise figure (5.8.2). The printed sets are CH3_LS_PRINTED / CH5_LS_PRINTED.
+The normalisation m^2 = 1 + alpha_n Phi^2 is the one of [74] and irrelevant here
+(alpha_n Phi^2 < 2e-5 in flight).
+
+Start-up of the scalar identifiers (``RateInertiaLS``, ``AngleInertiaLS``): see ``_InertiaLS``
+(filters survive ``reset()``, settle on the first sample, warm-up after every interruption).
+
 Everything per step is plain Python floats (no numpy); the filter matrices are computed once
 with scipy at construction (and again, cached, if the sample time changes).
 """
@@ -45,7 +60,7 @@ with scipy at construction (and again, cached, if the sample time changes).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg as la
@@ -129,6 +144,21 @@ class DiscreteFilter:
         self.u_last = None
         self.y = 0.0
 
+    def settle(self, u0: float, du0: float = 0.0) -> float:
+        """Put the filter in the state it would have after an infinitely long input ramp
+        u(t) = u0 + du0 t ending now: x = -A^-1 B u0 - A^-2 B du0 (the forced response; A is
+        Hurwitz for every filter used here). For a numerator with a double zero at s = 0
+        (s^2/(s+lambda)^2) the output and its derivative are then zero, for a single zero
+        (s/(s+lambda)) the output is zero for du0 = 0. Returns the output."""
+        if self.n:
+            Ai = np.linalg.inv(self._A)
+            b = self._B.ravel()
+            x = -Ai @ b * u0 - Ai @ Ai @ b * du0
+            self.x = [float(v) for v in x]
+        self.u_last = u0 if self.hold == "foh" else None
+        self.y = sum(c * v for c, v in zip(self.C, self.x)) + self.D * u0
+        return self.y
+
     def step(self, u: float, dt: float) -> float:
         if dt <= 0.0:  # repeated frame: no time has passed, only the input sample is recorded
             if self.hold == "foh":
@@ -198,15 +228,47 @@ class LSParams:
             raise ValueError("theta0 outside the projection bounds")
 
 
+def prior_covariance(lower: float, upper: float, theta0: float, noise_intensity: float) -> float:
+    """Initial covariance P0 of the scalar LS by its Kalman-Bucy reading.
+
+    With beta = 0 and m = 1, (3.23)/(5.19) is the Kalman-Bucy filter of the constant theta
+    measured through z = theta Phi + v, v white of intensity N (units of z^2 s), with the
+    filter covariance equal to N P. So P(0) = E[(theta* - theta0)^2] / N: the prior's mean
+    square error (theta* uniform on [lower, upper], Assumption 3.6.1) over the equation-error
+    intensity. Unlike a bare number, this is invariant to the units of u and of the rates
+    and to the filter gains (both z and Phi scale with 1/lambda; P0 Phi^2 does not).
+    """
+    if not (lower < upper and noise_intensity > 0):
+        raise ValueError("need lower < upper and a positive noise intensity")
+    a, b = lower - theta0, upper - theta0
+    return (b ** 3 - a ** 3) / (3.0 * (upper - lower)) / noise_intensity
+
+
+# Equation-error intensity N of (3.22) and (5.18), (rad/s)^2 s resp. rad^2 s. Both z filters
+# pass the measurement noise unattenuated at high frequency (s/(s+lambda) on the rate,
+# s^2/(s+lambda)^2 on the angle) and Phi is noise-free, so the residual z - theta* Phi is
+# close to white with N = sigma^2 T_s. With the Qball's measured noise of 5.8.2 (5.51),
+# Var(w) = 0.0003, which the thesis adds to the attitude, and T_s = 5 ms: N = 1.5e-6.
+# Measured in this pipeline (regression of the residual onto Phi in 5-10 s windows,
+# N = E[(int r Phi)^2 / int Phi^2]): 0.5e-6 .. 2.1e-6 for (3.22) on ALQT attitude flights,
+# 0.7e-6 .. 2.3e-6 for (5.18) on ALQC/AMC spiral flights (tests/test_adaptive_in_pipeline.py).
+NOISE_VAR_583 = 0.0003
+EQ_NOISE_INTENSITY = NOISE_VAR_583 * 0.005
+
 # Section 3.8.2 / Remark 3.6.1: theta = 1/J in [10, 49], beta = 0.001, P0 = 1e5, theta0 = 10.
-CH3_LS = LSParams(theta0=(10.0,), P0=1e5, beta=0.001, lower=10.0, upper=49.0, alpha_n=0.1)
+CH3_LS_PRINTED = LSParams(theta0=(10.0,), P0=1e5, beta=0.001, lower=10.0, upper=49.0, alpha_n=0.1)
+# Default: the printed settings with P0 by the Kalman-Bucy rule, (39^2/3)/1.5e-6 = 3.4e8
+# (docs/controllers.md, chapter 3: with this excitation the printed 1e5 needs 3-14 min).
+CH3_LS = replace(CH3_LS_PRINTED, P0=prior_covariance(10.0, 49.0, 10.0, EQ_NOISE_INTENSITY))
 # Section 4.7.1: beta = 0.001, P0 = 1e5 I3, theta0 = [-0.75, -0.5, 0.05]. Bounds on
 # theta_3 = 1/b_i = J/(2l) are not given (Assumption 4.4.1 only says they are known): we take
 # J in [0.01, 0.1] kg m^2, i.e. theta_3 in [0.025, 0.25] for roll/pitch.
 CH4_LS = LSParams(theta0=(-0.75, -0.5, 0.05), P0=1e5, beta=0.001, lower=0.025, upper=0.25,
                   proj_index=2, alpha_n=1.0)
 # Section 5.8.3: beta = 0.1, P(0) = 1e5, theta(0) = 5, 5 <= theta <= 77; m^2 = 1 + Phi^2.
-CH5_LS = LSParams(theta0=(5.0,), P0=1e5, beta=0.1, lower=5.0, upper=77.0, alpha_n=1.0)
+CH5_LS_PRINTED = LSParams(theta0=(5.0,), P0=1e5, beta=0.1, lower=5.0, upper=77.0, alpha_n=1.0)
+# Default: the printed settings (beta = 0.1 included) with P0 = (72^2/3)/1.5e-6 = 1.15e9.
+CH5_LS = replace(CH5_LS_PRINTED, P0=prior_covariance(5.0, 77.0, 5.0, EQ_NOISE_INTENSITY))
 
 
 class ScalarLS:
@@ -358,59 +420,129 @@ class VectorLS:
 # the thesis's identifiers
 # ---------------------------------------------------------------------------------------------
 
-class RateInertiaLS:
+class _InertiaLS:
+    """Common part of the scalar inertia identifiers (3.22)-(3.23) and (5.18)-(5.19).
+
+    Start-up (the thesis is silent). The parametric models hold exactly only for filters
+    whose past is consistent with the model; a filter started on a moving vehicle, or
+    carried through a ground contact (the floor's torques are not in (3.1)/(5.17)), adds
+    its initial-condition response (the exponentially decaying term of [74]), which decays
+    like e^{-lambda t} for (3.22) and (1 + lambda t) e^{-lambda t} for (5.18). Hence:
+
+    * the regression filters are signal history, not an estimate: ``reset()`` restarts the
+      *estimate* (theta-hat = theta0, P = P0) and leaves them running, so a reset in flight
+      (the pipeline resets the controller when Offboard tracking starts) loses nothing;
+      ``restart()`` also clears them (they settle on the next sample, z = 0);
+    * adaptation starts only after ``warmup_s`` of uninterrupted ``adapt=True`` (after the
+      first sample and after every ground contact): the time for the slowest
+      initial-condition mode to fall below 2 %, 4/lambda for (3.22), 6/lambda for (5.18).
+      With the printed P0 = 1e5 the start-up term hardly matters; with a covariance of
+      ~3e8 (CH3_LS) the first second of data would otherwise dominate theta-hat (tested).
+    """
+
+    fz: DiscreteFilter
+    fphi: DiscreteFilter
+    WARMUP_LAMBDAS = 4.0
+
+    def __init__(self, params: LSParams, warmup_s: float | None):
+        if warmup_s is None:
+            warmup_s = self.WARMUP_LAMBDAS / params.lam_radps
+        if not warmup_s >= 0.0:
+            raise ValueError("warmup_s must be >= 0")
+        self.ls = ScalarLS(params)
+        self.warmup_s = float(warmup_s)
+        self.restart()
+
+    @property
+    def theta(self) -> float:
+        return self.ls.theta
+
+    @property
+    def adapting(self) -> bool:
+        """True once the warm-up after the last interruption is over."""
+        return self._run >= self.warmup_s
+
+    def reset(self) -> None:
+        """Restart the estimate (theta0, P0); the filters keep their state."""
+        self.ls.reset()
+
+    def restart(self) -> None:
+        """Restart everything: estimate, filters (settled on the next sample), warm-up."""
+        self.fz.reset()
+        self.fphi.reset()
+        self.ls.reset()
+        self.z = self.phi = 0.0
+        self._cold = True
+        self._run = 0.0
+
+    def _step(self, sig: float, dsig: float, u_applied: float, dt: float, adapt: bool) -> float:
+        if self._cold:
+            if not (math.isfinite(sig) and math.isfinite(dsig)):
+                return self.ls.theta
+            z = self.fz.settle(sig, dsig)
+            phi = self.fphi.y
+            self._cold = False
+            self._run = 0.0
+        else:
+            z = self.fz.step(sig, dt)
+            phi = self.fphi.step(u_applied, dt)
+            if not (math.isfinite(z) and math.isfinite(phi)):   # a garbage sample: start over
+                self.fz.reset()
+                self.fphi.reset()
+                self._cold = True
+                self.z = self.phi = 0.0
+                return self.ls.theta
+        self.z, self.phi = z, phi
+        if not adapt:
+            self._run = 0.0
+            return self.ls.theta
+        if self._run < self.warmup_s:
+            self._run += max(dt, 0.0)
+            return self.ls.theta
+        return self.ls.update(z, phi, dt)
+
+
+class RateInertiaLS(_InertiaLS):
     """(3.22)-(3.23): estimate theta = 1/J of one roll/pitch axis from its Euler rate.
 
     z = s/(s+lambda)[phi-dot] (FOH), Phi = 2lKb/((s+lambda)(s+b))[u] (ZOH), scalar LS.
     ``sigma_K`` is 2lK (thrust-to-torque times armature gain, N m per unit PWM).
+    ``warmup_s=None``: 4/lambda (see _InertiaLS).
     """
 
-    def __init__(self, sigma_K: float, b: float, params: LSParams = CH3_LS, h: float = 0.005):
+    WARMUP_LAMBDAS = 4.0
+
+    def __init__(self, sigma_K: float, b: float, params: LSParams = CH3_LS, h: float = 0.005,
+                 warmup_s: float | None = None):
         lam = params.lam_radps
         self.fz = DiscreteFilter([1.0, 0.0], [1.0, lam], h, "foh")
         self.fphi = DiscreteFilter([sigma_K * b], _poly([-lam, -b]), h, "zoh")
-        self.ls = ScalarLS(params)
-
-    @property
-    def theta(self) -> float:
-        return self.ls.theta
-
-    def reset(self) -> None:
-        self.fz.reset()
-        self.fphi.reset()
-        self.ls.reset()
+        super().__init__(params, warmup_s)
 
     def update(self, rate: float, u_applied: float, dt: float, adapt: bool = True) -> float:
         """``rate`` measured now; ``u_applied`` the input held over the last dt."""
-        z = self.fz.step(rate, dt)
-        phi = self.fphi.step(u_applied, dt)
-        self.z, self.phi = z, phi
-        return self.ls.update(z, phi, dt) if adapt else self.ls.theta
+        return self._step(rate, 0.0, u_applied, dt, adapt)
 
 
-class AngleInertiaLS:
-    """(5.18)-(5.19): z = s^2/(s+lambda)^2 [phi] (FOH), Phi = sigma K b/((s+lambda)^2 (s+b))[u]."""
+class AngleInertiaLS(_InertiaLS):
+    """(5.18)-(5.19): z = s^2/(s+lambda)^2 [phi] (FOH), Phi = sigma K b/((s+lambda)^2 (s+b))[u].
 
-    def __init__(self, sigma_K: float, b: float, params: LSParams = CH5_LS, h: float = 0.005):
+    ``rate`` (optional) settles the z filter on the angle's current slope at a cold start.
+    ``warmup_s=None``: 6/lambda (see _InertiaLS).
+    """
+
+    WARMUP_LAMBDAS = 6.0
+
+    def __init__(self, sigma_K: float, b: float, params: LSParams = CH5_LS, h: float = 0.005,
+                 warmup_s: float | None = None):
         lam = params.lam_radps
         self.fz = DiscreteFilter([1.0, 0.0, 0.0], _poly([-lam, -lam]), h, "foh")
         self.fphi = DiscreteFilter([sigma_K * b], _poly([-lam, -lam, -b]), h, "zoh")
-        self.ls = ScalarLS(params)
+        super().__init__(params, warmup_s)
 
-    @property
-    def theta(self) -> float:
-        return self.ls.theta
-
-    def reset(self) -> None:
-        self.fz.reset()
-        self.fphi.reset()
-        self.ls.reset()
-
-    def update(self, angle: float, u_applied: float, dt: float, adapt: bool = True) -> float:
-        z = self.fz.step(angle, dt)
-        phi = self.fphi.step(u_applied, dt)
-        self.z, self.phi = z, phi
-        return self.ls.update(z, phi, dt) if adapt else self.ls.theta
+    def update(self, angle: float, u_applied: float, dt: float, adapt: bool = True,
+               rate: float = 0.0) -> float:
+        return self._step(angle, rate, u_applied, dt, adapt)
 
 
 class AttitudeLS3:
