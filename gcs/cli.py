@@ -10,6 +10,7 @@
     gcs arm | disarm | takeoff [--alt M] | land | rtl | mode NAME   [--vehicle I]
     gcs param list | get NAME | set NAME VALUE   [--vehicle I]
     gcs status [--vehicle I]
+    gcs log replay FILE.tlog [--speed X] | rerun FILE.qlog | plot FILE... -o DIR | summary FILE...
 
 Vehicles are numbered from 0 (MAVLink system id = index + 1). One-shot commands talk
 to a running vehicle through its ground-station port 18570+i from an ephemeral port.
@@ -488,7 +489,91 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("value", nargs="?")
     p.set_defaults(func=cmd_param)
     common(sub.add_parser("status", help="vehicle status")).set_defaults(func=cmd_status, vehicle_given=True)
+
+    lg = sub.add_parser("log", help="telemetry and flight logs: replay, rerun, plot, summary (docs/logs.md)")
+    lg = lg.add_subparsers(dest="log_cmd", required=True)
+    p = lg.add_parser("replay", help="play a .tlog back as live MAVLink from the vehicles' own ports")
+    p.add_argument("file", help=".tlog")
+    p.add_argument("--speed", type=_replay_speed, default=1.0, help="0.1 .. any, or max / 0: as fast as possible")
+    p.add_argument("--start", type=float, default=0.0, metavar="T", help="skip the first T seconds of the log")
+    p.add_argument("--to", metavar="URL", help="send to this link URL instead (udpout:HOST:PORT, udpin:, udp:, serial:)")
+    p.add_argument("--port-offset", type=int, default=0, help="shift the vehicle ports (default 0)")
+    p.add_argument("--progress", action="store_true", help="progress bar on stderr even when it is not a terminal")
+    p.add_argument("--json", action="store_true", help="print the replay's statistics as one JSON object")
+    p.set_defaults(func=cmd_log_replay)
+    p = lg.add_parser("rerun", help="re-run a .qlog's sensor frames through the onboard code; check the PWM")
+    p.add_argument("file", help="onboard flight log (.qlog)")
+    p.add_argument("--controller", help="re-run through this controller instead (open loop)")
+    p.add_argument("--param", action="append", default=[], metavar="K=V", help="with other parameters (open loop)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_log_rerun)
+    p = lg.add_parser("plot", help="thesis-style PNG figures of a flight")
+    p.add_argument("files", nargs="+", help=".qlog files, a log directory, or gcs fly/run --json output")
+    p.add_argument("-o", "--out-dir", required=True)
+    p.set_defaults(func=cmd_log_plot)
+    p = lg.add_parser("summary", help="numbers of a flight (.qlog) and of telemetry logs (.tlog)")
+    p.add_argument("files", nargs="+", help=".qlog/.tlog files, a log directory, or gcs fly/run --json output")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_log_summary)
     return ap
+
+
+# --- log ----------------------------------------------------------------------------------------
+
+def _replay_speed(text: str) -> float:
+    if text.lower() in ("max", "0"):
+        return 0.0
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a factor (0.1 and up) or max") from None
+    if not (math.isfinite(v) and v >= 0.1 or v == 0):
+        raise argparse.ArgumentTypeError(f"{text}: the speed is 0.1x and up, or max (0)")
+    return v
+
+
+def cmd_log_replay(args) -> int:
+    from gcs.replay import ReplayError, replay, report
+    try:
+        st = replay(args.file, speed=args.speed, start_s=args.start, to=args.to,
+                    port_offset=args.port_offset, progress=True if args.progress else None)
+    except ReplayError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(st.as_dict()) if args.json else report(st))
+    return 0
+
+
+def cmd_log_rerun(args) -> int:
+    from gcs.rerun import RerunError, report, rerun
+    try:
+        res = rerun(args.file, controller=args.controller, params=args.param)
+    except RerunError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(res.as_dict()) if args.json else report(res))
+    return 0 if res.open_loop or res.exact else 1
+
+
+def cmd_log_plot(args) -> int:
+    from gcs import logfiles
+    try:
+        figs = logfiles.plot(logfiles.resolve(args.files), args.out_dir)
+    except (logfiles.LogFilesError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    for name, paths in figs.items():
+        print(f"{name}: {len(paths)} figures in {os.path.dirname(paths[0]) if paths else args.out_dir}")
+        for p in paths:
+            print(f"  {p}")
+    return 0 if any(figs.values()) else 1
+
+
+def cmd_log_summary(args) -> int:
+    from gcs import logfiles
+    try:
+        d = logfiles.summary(logfiles.resolve(args.files))
+    except (logfiles.LogFilesError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(d) if args.json else logfiles.summary_text(d))
+    return 0
 
 
 def cmd_takeoff(args) -> int:

@@ -28,7 +28,7 @@ from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, Stat
 from onboard.fixedwing import FIXEDWING_ACCEPTANCE_M, FixedWingPipeline
 from onboard.navigator import NavParams, Navigator
 from onboard.parameters import VehicleParameters
-from onboard.recorder import FlightRecorder, controller_terms
+from onboard.recorder import FlightRecorder, InputRecorder, controller_terms, inputs_path
 from onboard.telemetry import Home
 from onboard.vehicle import VehiclePipeline
 from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, decode_sensor_datagram, encode_actuator
@@ -72,9 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class OnboardProcess:
-    """Wires the links to the pure pipeline; see module docstring."""
+    """Wires the links to the pure pipeline; see module docstring.
 
-    def __init__(self, args: argparse.Namespace):
+    ``open_link`` opens the DAQ and ground-station links from their URLs; ``gcs log
+    rerun`` passes one that returns offline links, so a logged flight is re-run through
+    exactly this wiring (pipeline, endpoint, mission and parameter servers)."""
+
+    def __init__(self, args: argparse.Namespace, open_link=open_link):
         self.args = args
         self.sysid = args.sysid
         i = self.sysid - 1
@@ -106,13 +110,25 @@ class OnboardProcess:
             on_set_current=self._mission_set_current)
         self.endpoint.param_server = ParamServer(self.vparams.store, send, self.sysid)
         terms = (self.pipeline.terms() if args.type == "fixedwing"
-                 else controller_terms(self.pipeline.controller))
+                 else controller_terms(self.pipeline.controller)) if args.log else []
+        self.inputs = InputRecorder(inputs_path(args.log)) if args.log else None
+        if self.inputs is not None:
+            # every message the endpoint handles (what the links accepted: well formed and,
+            # with signing, correctly signed), tagged with the frame count, so the rerun
+            # applies it between the same two frames
+            self.endpoint.handle = self._recording_handle(self.endpoint.handle, links)
         self.recorder = FlightRecorder(args.log, {"sysid": self.sysid, "vehicle_type": args.type,
                                                   "controller": "fixedwing_lqt" if args.type == "fixedwing"
                                                   else args.controller,
                                                   "attitude_filter": args.attitude_filter,
-                                                  "params": self.vparams.snapshot()},
-                                       terms) if args.log else None
+                                                  "params": self.vparams.snapshot(),
+                                                  # what gcs log rerun needs to rebuild this process
+                                                  "onboard_args": {"controller": args.controller,
+                                                                   "attitude_filter": args.attitude_filter,
+                                                                   "type": args.type, "home": args.home,
+                                                                   "param": list(args.param)},
+                                                  "home": [lat, lon, alt]},
+                                       terms, self.inputs) if args.log else None
         self._stop = False
         self.bus = self.bus_pub = None
         if args.bus:
@@ -143,12 +159,25 @@ class OnboardProcess:
         est = StateEstimator(EstimatorParams(attitude_filter=vp.attitude_filter))
         return VehiclePipeline(ctrl, est, nav, Commander(nav, CommanderParams()))
 
+    def _recording_handle(self, handle, links):
+        index = {id(link): k for k, link in enumerate(links)}
+        record = self.inputs.message
+
+        def recorded(link, msg, addr):
+            record(index.get(id(link), -1), addr, msg)
+            handle(link, msg, addr)
+        return recorded
+
     def _mission_changed(self, mission_type: int, items) -> None:
+        if self.inputs is not None:
+            self.inputs.mission(mission_type, items)
         if mission_type == MISSION:
             self.pipeline.nav.set_mission(nav_items(items, self.home))
             log.info("mission of %d items accepted", len(items))
 
     def _mission_set_current(self, seq: int) -> None:
+        if self.inputs is not None:
+            self.inputs.mission_current(seq)
         self.pipeline.nav.set_current(seq)
 
     def replace_estimator(self, attitude_filter: str) -> None:
