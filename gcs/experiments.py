@@ -166,7 +166,13 @@ def ch5_transient(scn: Scenario, data: dict[str, CaseData], out_dir: str):
             metrics[f"theta_hat_final_{name}"] = float(th[-1])
     a, m = scn.settings.get("alqc_case", "alqc"), scn.settings.get("amc_case", "amc")
     metrics["theta_true"] = 1.0 / _true_params(next(iter(data.values()))).inertia_kgm2[0]
-    claims = {"amc_smoother_than_alqc": metrics[f"control_tv_{m}"] < metrics[f"control_tv_{a}"]}
+    margin = float(scn.settings.get("smoother_margin", 0.0))
+    claims = {}
+    for sfx in ("", "_p0_printed"):
+        if a + sfx in data and m + sfx in data:
+            ratio = metrics[f"control_tv_{m}{sfx}"] / metrics[f"control_tv_{a}{sfx}"]
+            metrics[f"control_tv_ratio_amc_to_alqc{sfx}"] = ratio
+            claims[f"amc_smoother_than_alqc{sfx}"] = ratio < 1.0 - margin
     return metrics, claims, _figures(scn, data, out_dir, bumps=True)
 
 
@@ -202,9 +208,10 @@ def ch6_fixedwing(scn: Scenario, data: dict[str, CaseData], out_dir: str):
 # --- Chapters 5 and 6: formations ---------------------------------------------------------------
 
 def formation_metrics(scn: Scenario, results: dict, out_dir: str, form):
-    """Edge errors |d_ij - d*_ij| per case and edge: max, max over the first ``transient_s``,
-    rms after it; claims: after the transient every edge within ``tolerance`` of d*, and
-    (when both are flown) AMC's first-transient errors below ALQC's."""
+    """Edge errors |d_ij - d*_ij| per case and edge: max, max and rms over the first
+    ``transient_s``, rms and max after it; claims: after the transient every edge within
+    ``tolerance`` of d*, and (when both are flown) AMC's first-transient rms errors below
+    ALQC's."""
     T = float(scn.settings.get("transient_s", 50.0))
     tol = float(scn.settings.get("tolerance", 0.05))
     dstar = {f"{e.follower}-{e.neighbour}": e.distance for e in form.edges}
@@ -220,6 +227,7 @@ def formation_metrics(scn: Scenario, results: dict, out_dir: str, form):
             per_edge[edge] = {
                 "edge_error_max_m": float(e.max()),
                 "edge_error_max_first_transient_m": float(e[early].max()) if early.any() else None,
+                "edge_error_rms_first_transient_m": float(np.sqrt(np.mean(e[early] ** 2))) if early.any() else None,
                 "edge_error_rms_after_transient_m": float(np.sqrt(np.mean(e[late] ** 2))) if late.any() else None,
                 "edge_error_max_after_transient_m": float(e[late].max()) if late.any() else None,
                 "d_star_m": dstar[edge]}
@@ -229,14 +237,18 @@ def formation_metrics(scn: Scenario, results: dict, out_dir: str, form):
         metrics[f"edge_error_max_m_{name}"] = max(v["edge_error_max_m"] for v in per_edge.values())
         metrics[f"edge_error_max_first_{int(T)}s_m_{name}"] = max(
             (v["edge_error_max_first_transient_m"] or 0.0) for v in per_edge.values())
+        metrics[f"edge_error_rms_first_{int(T)}s_m_{name}"] = float(np.sqrt(np.mean(
+            [(v["edge_error_rms_first_transient_m"] or 0.0) ** 2 for v in per_edge.values()])))
         rms_after = [v["edge_error_rms_after_transient_m"] for v in per_edge.values()
                      if v["edge_error_rms_after_transient_m"] is not None]
         metrics[f"edge_error_rms_after_{int(T)}s_m_{name}"] = float(np.sqrt(np.mean(np.square(rms_after)))) if rms_after else None
         metrics[f"worst_relative_edge_error_after_{int(T)}s_{name}"] = worst_rel
         claims[f"edges_within_{int(tol * 100)}pct_after_{int(T)}s_{name}"] = bool(late.any()) and worst_rel < tol
     if "alqc" in results and "amc" in results:
-        a = metrics[f"edge_error_max_first_{int(T)}s_m_alqc"]
-        m = metrics[f"edge_error_max_first_{int(T)}s_m_amc"]
+        # the maximum of the first seconds is the initial shape error (t = 0), the same for
+        # both by construction: compare the rms over the transient instead
+        a = metrics[f"edge_error_rms_first_{int(T)}s_m_alqc"]
+        m = metrics[f"edge_error_rms_first_{int(T)}s_m_amc"]
         claims[f"amc_first_{int(T)}s_errors_below_alqc"] = m < a
     return metrics, claims, _formation_figures(results, out_dir, form)
 

@@ -280,6 +280,44 @@ def default(n: int, dimension: int = 3, spacing_m: float = 5.0, first_id: int = 
     return f
 
 
+def reform(f: Formation, lost: set[int]) -> Formation:
+    """The formation without the ``lost`` vehicles (beyond the thesis: fault tolerance).
+
+    The survivors keep their hierarchy order and their places in the desired shape; the
+    first survivor is the leader (so if the leader is lost the first follower takes over),
+    the next the first follower, then (3D) the second; every later vehicle senses the 3
+    (2D: 2) vehicles before it that are nearest in the desired shape. The sensing graph is
+    rebuilt with the thesis's structure, so it stays minimally persistent (3|V|-6, 2|V|-3)
+    and every R* is the survivors' desired relative position. Raises FormationError when
+    too few vehicles remain for a leader-follower formation in its dimension.
+    """
+    survivors = [m for m in f.members if m.id not in lost]
+    if len(survivors) == len(f.members):
+        return f
+    minimum = 4 if f.dimension == 3 else 3
+    if len(survivors) < minimum:
+        raise FormationError(f"{f.name}: {len(survivors)} vehicle(s) left after losing {sorted(lost)}; "
+                             f"a {f.dimension}D formation needs at least {minimum}")
+    shape = f.desired_positions()
+    roles = ROLES_3D if f.dimension == 3 else ROLES_2D
+    need = 3 if f.dimension == 3 else 2
+    members = [Member(m.id, roles[min(k, len(roles) - 1)], m.spawn) for k, m in enumerate(survivors)]
+    edges = []
+    for k, m in enumerate(members[1:], start=1):
+        before = [b.id for b in members[:k]]
+        if m.role == "first":
+            sensed = before[:1]
+        elif m.role == "second":
+            sensed = before[:2]
+        else:
+            sensed = sorted(before, key=lambda j: (float(np.linalg.norm(shape[m.id] - shape[j])), before.index(j)))[:need]
+        for j in sorted(sensed, key=before.index):
+            edges.append(Edge(m.id, j, tuple(float(x) for x in shape[m.id] - shape[j])))
+    g = Formation(f.name, f.dimension, members, edges, f.velocity_feedforward, f.acceptance_m)
+    validate(g, f"{f.name} without {sorted(lost)}", min_separation_m=0.0)
+    return g
+
+
 def edge_errors(f: Formation, positions: dict[int, np.ndarray]) -> dict[tuple[int, int], float]:
     """|d_ij - d*_ij| per edge for measured positions."""
     out = {}

@@ -13,7 +13,9 @@ Beyond the thesis, optionally (``velocity_feedforward``, on by default): the fol
 targets carry the mean velocity of the vehicles they sense, so a follower's position
 loop need not wait for a position error to build up before it moves with the formation.
 A follower whose neighbour's state is missing keeps its last target (reported in
-``stale``), never a target computed from stale or absent data.
+``stale``), never a target computed from stale or absent data. A vehicle declared lost
+is taken out of the graph for good (``reform``, gcs/formation.py): the survivors fly a
+re-formed minimally persistent formation, a new leader continuing Algorithm 1.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from gcs.formation import Formation
+from gcs.formation import Formation, reform
 
 Vec3 = tuple[float, float, float]
 
@@ -59,6 +61,12 @@ class FormationSupervisor:
         if p1 is not None and self.k < M - 1 and np.linalg.norm(p1 - np.asarray(self.waypoints[self.k])) <= self.delta:
             self.k += 1
         return Target(tuple(float(x) for x in self.waypoints[self.k]))
+
+    def reform(self, lost: set[int]) -> None:
+        """Take ``lost`` out of the formation (FormationError when too few remain)."""
+        self.formation = reform(self.formation, set(lost))
+        self.__post_init__()
+        self.targets = {i: t for i, t in self.targets.items() if i in self.order}
 
     def update(self, states: dict[int, tuple[Sequence[float], Sequence[float]]]) -> dict[int, Target]:
         """``states``: sysid -> (position, velocity), ENU. Returns the targets of this step."""

@@ -78,3 +78,37 @@ def test_ch6_three_aircraft_hold_the_formation(tmp_path):
     assert m["worst_relative_edge_error_after_60s_lqt"] < 0.15
     assert m["edge_error_rms_after_60s_m_lqt"] < 10.0
     assert all(os.path.exists(f) for f in r["figures"]) and len(r["figures"]) == 2
+
+
+def test_ch3_kalman_beats_complementary_and_theta_hat_converges(tmp_path):
+    r = run("ch3_attitude", tmp_path, 250, duration=40.0)
+    m = r["metrics"]
+    assert r["failed_cases"] == {} and r["passed"], (m, r["claims"])
+    assert m["mse_roll_kalman"] < m["mse_roll_complementary"]
+    assert m["mse_pitch_kalman"] < m["mse_pitch_complementary"]
+    assert abs(m["theta_hat_final"] - m["theta_true"]) / m["theta_true"] < 0.10
+    assert abs(m["theta_true"] - 1 / (1.1 * 0.03)) < 1e-9
+
+
+def test_ch5_alqc_and_amc_recover_the_initial_error_alike(tmp_path):
+    # the thesis's "AMC smoother" does not show: both inputs agree within a few percent
+    # (docs/controllers.md); what holds is that both fly the transient without blowing up
+    r = run("ch5_transient", tmp_path, 260, duration=30.0, cases=("alqc", "amc"))
+    m = r["metrics"]
+    assert r["failed_cases"] == {}
+    for c in ("alqc", "amc"):
+        assert 1.3 < m[f"peak_error_{c}_m"] < 1.6        # the initial error, never exceeded
+        assert m[f"rms_error_{c}_m"] < 0.35
+    assert abs(m["control_tv_ratio_amc_to_alqc"] - 1.0) < 0.05
+    assert r["claims"]["amc_smoother_than_alqc"] is False
+
+
+def test_ch5_five_quadrotors_converge_to_the_formation(tmp_path):
+    scn = load_scenario("scenarios/ch5_formation.toml")
+    scn.duration_s, scn.settings["transient_s"] = 40.0, 30.0
+    scn.cases = [c for c in scn.cases if c.name == "alqc"]
+    r = run_scenario(scn, out_dir=str(tmp_path / "ch5f"), port_offset=270)
+    m = r["metrics"]
+    assert r["failed_cases"] == {} and r["passed"], m
+    assert m["edge_error_max_first_30s_m_alqc"] > 5.0          # from the 5.8.4 initial positions
+    assert m["worst_relative_edge_error_after_30s_alqc"] < 0.05
