@@ -239,11 +239,17 @@ def cmd_swarm_launch(args) -> int:
               f"udp 14550 / {p.host}:{p.gcs_local(i):<6}  {p.daq(i)}")
     sys.stdout.flush()
     try:
+        reported: set = set()
         while not stop:
             dead = swarm.dead()
-            if dead:
+            if swarm.sitl.poll() is not None or (dead and all(p.poll() is not None for p in swarm.onboard)):
                 print(f"process(es) exited: {', '.join(dead)}; stopping the swarm", file=sys.stderr)
                 break
+            for d in dead:   # one vehicle's crash does not take the others down
+                if d not in reported:
+                    reported.add(d)
+                    print(f"process exited: {d}; the other vehicles keep running "
+                          f"('gcs swarm status' shows it dead)", file=sys.stderr)
             time.sleep(0.2)
     finally:
         swarm.stop()

@@ -190,6 +190,7 @@ class Swarm:
             if p.poll() is None:
                 try:
                     p.send_signal(signal.SIGTERM)
+                    p.send_signal(signal.SIGCONT)   # a stopped (SIGSTOP) child acts on it too
                 except ProcessLookupError:
                     pass
         deadline = time.monotonic() + timeout
@@ -226,34 +227,108 @@ class Swarm:
         self.stop()
 
 
-def stop_recorded(offset: int = 0, timeout: float = 5.0) -> list[int]:
-    """``gcs swarm stop``: end the swarm recorded in the state file. Returns PIDs signalled."""
-    path = state_path(offset)
+def _cmdline(pid: int) -> Optional[list[str]]:
     try:
-        with open(path) as f:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return [a.decode(errors="replace") for a in fh.read().split(b"\0") if a]
+    except OSError:
+        return None
+
+
+def is_running(pid: Optional[int]) -> bool:
+    """The process exists and is not a zombie (an exited child not yet reaped is gone)."""
+    if not pid:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return os.path.exists(f"/proc/{pid}") or not os.path.isdir("/proc")
+
+
+def _is_ours(pid: int, module: str, offset: Optional[int]) -> bool:
+    """``pid`` still runs ``module`` (with ``--port-offset offset``): a PID recorded before a
+    crash may have been reused by another program since, which must not be signalled."""
+    cmd = _cmdline(pid)
+    if cmd is None:
+        return not os.path.isdir("/proc")   # no /proc: trust the record
+    if not any(a == module or a.endswith(f"/{module}") or a.endswith(f"{module}.py") for a in cmd):
+        return False
+    if offset is None:
+        return True
+    try:
+        return cmd[cmd.index("--port-offset") + 1] == str(offset)
+    except (ValueError, IndexError):
+        return offset == 0
+
+
+def recorded_processes(offset: int = 0) -> list[dict]:
+    """The processes of the swarm recorded for ``offset`` (``gcs swarm status``/``stop``):
+    ``{"role": "launcher" | "sitl" | "onboard" | "bridge", "vehicle": sysid or None,
+    "pid": P, "running": bool}``; ``running`` is False for an exited process and for a
+    PID now used by something else."""
+    try:
+        with open(state_path(offset)) as f:
             st = json.load(f)
     except (FileNotFoundError, ValueError):
         return []
-    pids = [p for p in [st.get("launcher")] + st.get("onboard", []) + [st.get("sitl")] if p]
+    n = int(st.get("vehicles", 0))
+    out = []
+    launcher = st.get("launcher")
+    if launcher:
+        cmd = _cmdline(launcher) or []
+        ours = "swarm" in cmd and "launch" in cmd   # `gcs swarm launch`, not a script using Swarm
+        out.append({"role": "launcher", "vehicle": None, "pid": launcher,
+                    "running": ours and is_running(launcher)})
+    if st.get("sitl"):
+        pid = st["sitl"]
+        out.append({"role": "sitl", "vehicle": None, "pid": pid,
+                    "running": is_running(pid) and _is_ours(pid, "sitl.main", offset)})
+    for k, pid in enumerate(st.get("onboard", [])):
+        if k < n:
+            out.append({"role": "onboard", "vehicle": k + 1, "pid": pid,
+                        "running": is_running(pid) and _is_ours(pid, "onboard.main", offset)})
+        else:
+            out.append({"role": "bridge", "vehicle": k - n + 1, "pid": pid,
+                        "running": is_running(pid) and _is_ours(pid, "protocol.ptybridge", None)})
+    return out
+
+
+def stop_recorded(offset: int = 0, timeout: float = 5.0) -> list[int]:
+    """``gcs swarm stop``: end the swarm recorded in the state file. Returns PIDs signalled.
+
+    Works after crashes too: only processes that still run what was recorded are
+    signalled (a reused PID is left alone); SIGCONT follows SIGTERM so a stopped process
+    acts on it; whatever is left after ``timeout`` gets SIGKILL, with its process group
+    (each child leads its own)."""
+    path = state_path(offset)
+    procs = [p for p in recorded_processes(offset) if p["running"]]
     signalled = []
-    for pid in pids:
-        try:
-            os.kill(pid, signal.SIGTERM)
-            signalled.append(pid)
-        except (ProcessLookupError, PermissionError):
-            pass
+    for p in procs:
+        for sig in (signal.SIGTERM, signal.SIGCONT):
+            try:
+                os.kill(p["pid"], sig)
+            except (ProcessLookupError, PermissionError):
+                break
+        else:
+            signalled.append(p["pid"])
     deadline = time.monotonic() + timeout
     for pid in signalled:
-        while time.monotonic() < deadline:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                break
+        while time.monotonic() < deadline and is_running(pid):
             time.sleep(0.05)
-        else:
+        if is_running(pid):
             try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
+                if os.getpgid(pid) == pid:
+                    os.killpg(pid, signal.SIGKILL)
+                else:
+                    os.kill(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
                 pass
     try:
         os.unlink(path)

@@ -10,6 +10,7 @@ every message sent either way before it has been processed), calls
 from __future__ import annotations
 
 import os
+import signal
 import time
 from dataclasses import dataclass
 from typing import Optional, Protocol
@@ -51,10 +52,66 @@ class LockstepResult:
                 "loop_real_time_factor": sim / self.loop_wall_s if self.loop_wall_s > 0 else 0.0}
 
 
-def flush_all(sessions: list[VehicleSession], timeout: float = 10.0) -> None:
+#: how often a waiting ground station checks whether a process of the swarm has exited:
+#: a crashed vehicle or sitl ends the run with an error naming it within about this long
+DEATH_POLL_S = 0.6
+
+
+def exited(swarm: Swarm) -> Optional[str]:
+    """The processes of ``swarm`` that have exited, named by vehicle, or None."""
+    if not swarm.dead():
+        return None
+    names = []
+    if swarm.sitl is not None and swarm.sitl.poll() is not None:
+        names.append(f"the sitl (pid {swarm.sitl.pid}, {_exit_text(swarm.sitl.returncode)})")
+    names += [f"vehicle {i + 1}'s onboard process (pid {p.pid}, {_exit_text(p.returncode)})"
+              for i, p in enumerate(swarm.onboard) if p.poll() is not None]
+    return f"{', '.join(names) or 'a process'} exited; details: {', '.join(swarm.dead())}"
+
+
+def _exit_text(code: int) -> str:
+    if code is not None and code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+def flush_all(sessions: list[VehicleSession], timeout: float = 10.0, swarm: Optional[Swarm] = None) -> None:
+    """Every vehicle's TIMESYNC round trip (see gcs/session.py); with ``swarm``, a process
+    that exits meanwhile ends the wait at once (LockstepError naming it)."""
     tokens = [s.send_flush() for s in sessions]
     for s, tok in zip(sessions, tokens):
-        s.wait_flush(tok, timeout)
+        if swarm is None:
+            s.wait_flush(tok, timeout)
+            continue
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                s.wait_flush(tok, min(DEATH_POLL_S, max(0.0, deadline - time.monotonic())))
+                break
+            except FlushTimeout:
+                why = exited(swarm)
+                if why is not None:
+                    raise LockstepError(f"lockstep: {why}") from None
+                if time.monotonic() >= deadline:
+                    raise
+
+
+def wait_tick(clock: ClockClient, swarm: Swarm, timeout: float) -> Tick:
+    """The next tick, or LockstepError as soon as a process of the swarm has exited."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return clock.wait_tick(timeout=min(DEATH_POLL_S, max(0.0, deadline - time.monotonic())))
+        except TimeoutError:
+            why = exited(swarm)
+            if why is not None:
+                t = f" after t={clock.last.t:.2f} s" if clock.last is not None else " before the first tick"
+                raise LockstepError(f"lockstep: {why}{t}") from None
+            if time.monotonic() >= deadline:
+                raise LockstepError(f"no lockstep tick from the sitl within {timeout:g} s; exited: none") from None
 
 
 def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0,
@@ -80,15 +137,12 @@ def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0,
     try:
         clock.attach()
         while not script.done:
-            try:
-                tick = clock.wait_tick(timeout=tick_timeout_s)
-            except TimeoutError as exc:
-                raise LockstepError(f"{exc}; exited: {', '.join(swarm.dead()) or 'none'}") from None
+            tick = wait_tick(clock, swarm, tick_timeout_s)
             if t_first is None:
                 t_first = time.monotonic()
             simclock.t_sim = tick.t
             try:
-                flush_all(sessions)
+                flush_all(sessions, swarm=swarm)
             except FlushTimeout as exc:
                 raise LockstepError(f"{exc}; exited: {', '.join(swarm.dead()) or 'none'}") from None
             script.on_tick(tick, sessions)

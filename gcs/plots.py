@@ -46,9 +46,9 @@ from protocol.modes import FlightMode  # noqa: E402
 # --- constants -----------------------------------------------------------------------------
 
 #: defaults of onboard/recorder.py, used when a log's header does not list them
-TASKS = ["idle", "takeoff", "mission_takeoff", "mission", "hold", "land", "rtl", "offboard"]
-EVENTS = ["reached", "current", "mission_done", "landed", "takeoff_done"]
-FLIGHT_TASKS = ("takeoff", "mission_takeoff", "mission", "hold", "land", "rtl", "offboard")
+TASKS = ["idle", "takeoff", "mission_takeoff", "mission", "hold", "land", "rtl", "offboard", "descend"]
+EVENTS = ["reached", "current", "mission_done", "landed", "takeoff_done", "failsafe"]
+FLIGHT_TASKS = ("takeoff", "mission_takeoff", "mission", "hold", "land", "rtl", "offboard", "descend")
 
 #: parameter prefix of each controller's gains (onboard/control/registry.py PREFIX)
 CONTROLLER_PREFIX = {"baseline": "BL", "alqt": "AQT", "ppb_indirect": "PBI", "ppb_direct": "PBD",

@@ -42,11 +42,13 @@ def formation_state_path(offset: int = 0) -> str:
     return os.path.join(base, f"qball-formation-{os.getuid()}-{offset}.json")
 
 
-def open_sessions(n: int, ports: PortPlan, timeout: float) -> list[VehicleSession]:
+def open_sessions(n: int, ports: PortPlan, timeout: float, skip=()) -> list[VehicleSession]:
+    """``skip``: system ids not to wait for (their process is known to be gone)."""
     sessions = [VehicleSession(i, ports) for i in range(n)]
     deadline = time.monotonic() + timeout
     for s in sessions:
-        s.connect(timeout=max(0.2, deadline - time.monotonic()))
+        if s.sysid not in skip:
+            s.connect(timeout=max(0.2, deadline - time.monotonic()))
     return sessions
 
 
@@ -58,7 +60,16 @@ def link_health(s: VehicleSession) -> str:
     return "ok" if age < 1.5 else f"lost {age:.0f} s"
 
 
-def status_rows(sessions: list[VehicleSession], formation: Optional[Formation]) -> list[str]:
+def dead_vehicles(offset: int) -> dict[int, int]:
+    """System id -> PID of each vehicle whose recorded onboard process is no longer running
+    (``gcs swarm launch``'s state file, gcs/launcher.py): reported as dead without waiting."""
+    from gcs.launcher import recorded_processes
+    return {p["vehicle"]: p["pid"] for p in recorded_processes(offset)
+            if p["role"] == "onboard" and not p["running"]}
+
+
+def status_rows(sessions: list[VehicleSession], formation: Optional[Formation],
+                dead: Optional[dict[int, int]] = None) -> list[str]:
     pos = {s.sysid: np.asarray(s.view.p) for s in sessions if not math.isnan(s.view.p[0])}
     edge_err: dict[int, float] = {}
     if formation is not None:
@@ -71,6 +82,9 @@ def status_rows(sessions: list[VehicleSession], formation: Optional[Formation]) 
     for s in sessions:
         v = s.view
         role = formation.member(s.sysid).role if formation is not None and s.sysid in formation.ids else "-"
+        if dead and s.sysid in dead:
+            rows.append(f"{s.sysid:>5} {role:<9} DEAD: onboard process (pid {dead[s.sysid]}) has exited")
+            continue
         if not v.heartbeat:
             rows.append(f"{s.sysid:>5} {role:<9} no answer")
             continue
@@ -88,7 +102,9 @@ HEADER = (f"{'sysid':>5} {'role':<9} {'mode':<9} {'state':<9} {'landed':<10} {'p
 
 
 def status(n: int, ports: PortPlan, formation: Optional[Formation], watch: bool, timeout: float) -> int:
-    sessions = open_sessions(n, ports, timeout)
+    dead = dead_vehicles(ports.offset)
+    # a vehicle whose process is gone is not waited for (it is reported at once)
+    sessions = open_sessions(n, ports, timeout, skip=dead)
     try:
         while True:
             deadline = time.monotonic() + 0.5
@@ -96,14 +112,15 @@ def status(n: int, ports: PortPlan, formation: Optional[Formation], watch: bool,
                 for s in sessions:
                     s.drain()
                 time.sleep(0.02)
-            rows = status_rows(sessions, formation)
+            dead = dead_vehicles(ports.offset)
+            rows = status_rows(sessions, formation, dead)
             if watch:
                 sys.stdout.write("\x1b[2J\x1b[H")
             print(HEADER)
             print("\n".join(rows))
             sys.stdout.flush()
             if not watch:
-                return 0 if all("no answer" not in r for r in rows) else 3
+                return 0 if all("no answer" not in r and "DEAD" not in r for r in rows) else 3
             for s in sessions:
                 s.conn.heartbeat()
             time.sleep(0.5)

@@ -3,6 +3,12 @@
 Pure logic, no I/O. Every request returns ``(MAV_RESULT, reason)`` so the MAVLink
 endpoint can answer COMMAND_ACK and log a line naming the problem; a refused
 request changes nothing.
+
+Failsafes (onboard/failsafe.py) decide, the commander acts: ``apply_failsafe`` switches
+mode and navigator task, and queues the failsafe's text in ``alerts`` (severity, text)
+for STATUSTEXT. A ground station's request after a failsafe takes over from it, but
+while the vehicle descends without a position (mocap lost) only Land and disarm are
+accepted.
 """
 
 from __future__ import annotations
@@ -45,6 +51,8 @@ class Commander:
         self.armed_at: Optional[float] = None
         self.offboard_t: Optional[float] = None     # sensor time of the last valid setpoint
         self.events: list[str] = []                 # human-readable, for STATUSTEXT and logs
+        self.alerts: list[tuple[int, str]] = []     # (MAV_SEVERITY, text): failsafes, for STATUSTEXT
+        self.failsafe = None                        # onboard.failsafe.Failsafe, wired by the pipeline
 
     # -- derived state -----------------------------------------------------------------
     @property
@@ -61,11 +69,56 @@ class Commander:
         if self.nav.task in ("land", "rtl") and self.nav.segment is not None \
                 and getattr(self.nav.segment, "p1", (0, 0, 1))[2] < self.nav.home[2]:
             return mavlink.MAV_LANDED_STATE_LANDING
+        if self.nav.task == "descend":
+            return mavlink.MAV_LANDED_STATE_LANDING
         return mavlink.MAV_LANDED_STATE_IN_AIR
 
     def _note(self, text: str) -> None:
         log.info("%s", text)
         self.events.append(text)
+
+    def _alert(self, severity: int, text: str) -> None:
+        (log.warning if severity <= mavlink.MAV_SEVERITY_WARNING else log.info)("%s", text)
+        self.alerts.append((severity, text))
+
+    def _user(self, what: str) -> Optional[Result]:
+        """A ground station's request: refused while descending without a position;
+        otherwise it takes over from any failsafe in force."""
+        fs = self.failsafe
+        if fs is None:
+            return None
+        if fs.descending_blind:
+            return DENIED, f"{what} refused: no position (mocap lost), descending"
+        fs.user_override()
+        return None
+
+    # -- failsafes -----------------------------------------------------------------------------
+    def apply_failsafe(self, action, est: Estimate) -> None:
+        """Carry out one ``onboard.failsafe.FailsafeAction`` (already arbitrated)."""
+        self._alert(action.severity, action.text)
+        kind = action.action
+        if not self.armed or kind in ("info", "warn", "reset"):
+            return
+        if kind == "descend":
+            if self.nav.landed or self.nav.task == "idle":
+                return
+            self.mode = FlightMode.AUTO_LAND
+            rate = self.failsafe.params.descent_mps if self.failsafe is not None else 0.3
+            self.nav.start_descend(est, rate)
+            return
+        if self.nav.landed or self.nav.task == "idle" or self.nav.task == "descend":
+            return
+        if kind == "hold":
+            self.mode = FlightMode.AUTO_LOITER
+            self.nav.start_hold_here(est)
+        elif kind == "rtl":
+            self.mode = FlightMode.AUTO_RTL
+            self.nav.start_rtl(est, alt=action.alt)
+        elif kind == "land":
+            if self.nav.task != "land":
+                self.mode = FlightMode.AUTO_LAND
+                # after a DAQ gap the old reference means nothing: descend from where it is
+                self.nav.start_land(est, from_estimate=action.source == "daq")
 
     # -- requests --------------------------------------------------------------------------
     def arm(self, est: Estimate) -> Result:
@@ -73,6 +126,9 @@ class Commander:
             return ACCEPTED, "already armed"
         if not self.sensors_ok:
             return TEMP_REJECTED, "arming refused: DAQ sensor frames not healthy"
+        why = self.failsafe.arming_problem() if self.failsafe is not None else None
+        if why is not None:
+            return DENIED, why
         self.armed = True
         self.armed_at = est.t
         self.nav.task = "idle"
@@ -95,6 +151,8 @@ class Commander:
         self.nav.segment = None
         self.nav.landed = True
         self.mode = FlightMode.AUTO_LOITER
+        if self.failsafe is not None:
+            self.failsafe.disarmed()
         self._note(why)
 
     def takeoff(self, est: Estimate, alt_rel: Optional[float]) -> Result:
@@ -104,6 +162,8 @@ class Commander:
             return DENIED, "takeoff refused: not armed"
         if not self.nav.landed:
             return DENIED, "takeoff refused: already flying"
+        if self.failsafe is not None and not self.failsafe.position_ok:
+            return TEMP_REJECTED, "takeoff refused: no position (mocap)"
         self.mode = FlightMode.AUTO_TAKEOFF
         self.nav.start_takeoff(est, alt_rel)
         self._note(f"takeoff to {self.nav.hold_p[2]:.2f} m")
@@ -112,6 +172,10 @@ class Commander:
     def land(self, est: Estimate) -> Result:
         if not self.armed or self.nav.landed:
             return DENIED, "land refused: not flying"
+        if self.nav.task == "descend":
+            return ACCEPTED, "descending (no position)"
+        if (r := self._user("land")) is not None:
+            return r
         self.mode = FlightMode.AUTO_LAND
         self.nav.start_land(est)
         self._note("landing")
@@ -120,6 +184,8 @@ class Commander:
     def rtl(self, est: Estimate) -> Result:
         if not self.armed or self.nav.landed:
             return DENIED, "return refused: not flying"
+        if (r := self._user("return")) is not None:
+            return r
         self.mode = FlightMode.AUTO_RTL
         self.nav.start_rtl(est)
         self._note("returning to launch")
@@ -130,6 +196,10 @@ class Commander:
             return DENIED, "mission start refused: no mission uploaded"
         if not self.armed:
             return DENIED, "mission start refused: not armed"
+        if (r := self._user("mission start")) is not None:
+            return r
+        if self.failsafe is not None and not self.failsafe.position_ok:
+            return TEMP_REJECTED, "mission start refused: no position (mocap)"
         self.mode = FlightMode.AUTO_MISSION
         self.nav.start_mission(est)
         self._note(f"mission started at item {self.nav.current}")
@@ -144,12 +214,16 @@ class Commander:
         if not 0.2 <= alt <= self.params.max_takeoff_alt_m:
             return DENIED, (f"reposition refused: altitude {alt:.2f} m over home outside "
                             f"[0.2, {self.params.max_takeoff_alt_m:g}] m")
+        if (r := self._user("reposition")) is not None:
+            return r
         self.mode = FlightMode.AUTO_LOITER
         self.nav.start_goto(est, target, speed, psi)
         self._note(f"going to ({target[0]:.2f}, {target[1]:.2f}, {target[2]:.2f}) m")
         return ACCEPTED, "repositioning"
 
     def hold(self, est: Estimate) -> Result:
+        if self.armed and not self.nav.landed and (r := self._user("hold")) is not None:
+            return r
         self.mode = FlightMode.AUTO_LOITER
         if self.armed and not self.nav.landed:
             self.nav.start_hold_here(est)
@@ -176,6 +250,8 @@ class Commander:
         if mode == FlightMode.AUTO_TAKEOFF:
             return self.takeoff(est, None)
         if mode == FlightMode.OFFBOARD:
+            if self.armed and not self.nav.landed and (r := self._user("mode Offboard")) is not None:
+                return r
             if self.offboard_t is None or est.t - self.offboard_t > self.params.offboard_loss_s:
                 return DENIED, "mode Offboard refused: no recent SET_POSITION_TARGET_LOCAL_NED stream"
             self.mode = mode

@@ -49,6 +49,7 @@ DEFAULT_RATES_HZ = {
     M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
     M.MAVLINK_MSG_ID_VFR_HUD: 4.0,
     M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
 }
 
 PROTOCOL_VERSION_ID = 300   # not in every pymavlink common dialect
@@ -152,7 +153,13 @@ class GroundEndpoint:
             return tm.heartbeat(c, self.daq_ok, self.mav_type)
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             errors = sum(l.stats.bad_frames for l in self.links)
-            return tm.sys_status(rec, self.daq_ok, errors)
+            mv, ca, pct = tm.battery_fields(getattr(self.pipeline, "battery", None))
+            msg = tm.sys_status(rec, self.daq_ok, errors, mv, pct)
+            msg.current_battery = ca
+            return msg
+        if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
+            mon = getattr(self.pipeline, "battery", None)
+            return tm.battery_status(mon) if mon is not None and mon.remaining is not None else None
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return tm.extended_sys_state(c)
         if msg_id == M.MAVLINK_MSG_ID_MISSION_CURRENT:
@@ -184,6 +191,9 @@ class GroundEndpoint:
         for text in self.commander.events:
             self.statustext(M.MAV_SEVERITY_INFO, text)
         self.commander.events.clear()
+        for severity, text in self.commander.alerts:   # failsafes (onboard/failsafe.py)
+            self.statustext(severity, text)
+        self.commander.alerts.clear()
         for msg_id, hz in self.rates_hz.items():
             if hz <= 0:
                 continue
@@ -215,6 +225,8 @@ class GroundEndpoint:
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             if msg.type == M.MAV_TYPE_GCS:
                 self.last_gcs_heartbeat_t = self.pipeline.est.t
+                if hasattr(self.pipeline, "gcs_heartbeat"):   # the link-loss failsafe
+                    self.pipeline.gcs_heartbeat(self.pipeline.est.t)
             return
         if mid == M.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0 and self._for_us(msg):

@@ -20,11 +20,13 @@ import sys
 import time
 from typing import Optional
 
+from onboard.battery import BatteryMonitor
 from onboard.commander import Commander, CommanderParams
 from onboard.control import registry
 from onboard.endpoint import GroundEndpoint, Peer
 from onboard.mission_items import nav_items
 from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, StateEstimator
+from onboard.failsafe import Failsafe
 from onboard.fixedwing import FIXEDWING_ACCEPTANCE_M, FixedWingPipeline
 from onboard.navigator import NavParams, Navigator
 from onboard.parameters import VehicleParameters
@@ -157,7 +159,8 @@ class OnboardProcess:
         nav = Navigator(vp.nav_params())
         ctrl = registry.create(vp.controller, params=QballParams(), gains=vp.controller_gains())
         est = StateEstimator(EstimatorParams(attitude_filter=vp.attitude_filter))
-        return VehiclePipeline(ctrl, est, nav, Commander(nav, CommanderParams()))
+        return VehiclePipeline(ctrl, est, nav, Commander(nav, CommanderParams()),
+                               failsafe=Failsafe(vp.failsafe), battery=BatteryMonitor(vp.battery))
 
     def _recording_handle(self, handle, links):
         index = {id(link): k for k, link in enumerate(links)}
@@ -203,11 +206,22 @@ class OnboardProcess:
         last_frame_wall: Optional[float] = None
         last_contact = last_hb = 0.0
         ms, ps = self.endpoint.mission_server, self.endpoint.param_server
+        daq_lost = False
+        empty_wakeups = 0
         while not self._stop:
             for key, _ in sel.select(0.1):
                 if key.data is None:
                     if self._on_daq():
                         last_frame_wall = time.monotonic()
+                        empty_wakeups = 0
+                    elif self._daq_datagrams == 0:
+                        # readable with nothing in it, again and again: a hung-up serial line
+                        # (or an ICMP storm); back off instead of spinning
+                        empty_wakeups += 1
+                        if empty_wakeups > 20:
+                            time.sleep(0.05)
+                    else:
+                        empty_wakeups = 0
                 else:
                     link = key.data
                     for msg, addr in link.recv():
@@ -219,6 +233,15 @@ class OnboardProcess:
             now = time.monotonic()
             stale = last_frame_wall is None or now - last_frame_wall > DAQ_STALE_S
             self.endpoint.daq_ok = not stale
+            if stale != daq_lost and last_frame_wall is not None:
+                # the vehicle cannot act without frames (docs/failsafes.md): the DAQ's watchdog
+                # stops the motors; when frames return after a gap the DAQ failsafe applies
+                daq_lost = stale
+                text = (f"DAQ link lost: no sensor frames for {DAQ_STALE_S:g} s" if stale
+                        else "DAQ sensor frames again")
+                (log.error if stale else log.info)("%s", text)
+                self.endpoint.statustext(mavlink.MAV_SEVERITY_CRITICAL if stale else mavlink.MAV_SEVERITY_INFO,
+                                         text)
             if stale:
                 if now - last_contact > DAQ_CONTACT_S:
                     self.daq.send(mavlink.MAVLink_heartbeat_message(
@@ -238,7 +261,9 @@ class OnboardProcess:
         """Sensor frames from the DAQ link: whole-frame datagrams take the fast path,
         anything else (serial byte streams, other messages) the generic parser."""
         link = self.daq
-        for data, peer in link.recv_raw():
+        batch = link.recv_raw()
+        self._daq_datagrams = len(batch)
+        for data, peer in batch:
             f = decode_sensor_datagram(data) if link.parser_idle(peer) else None
             if f is not None:
                 link.stats.frames_in += 3

@@ -15,7 +15,17 @@ frame). Semantics follow PX4 where users expect them:
 * every item, DO items and the last one included, produces a "reached" event
   (MAVSDK only reports a mission finished after MISSION_ITEM_REACHED of the last);
 * after the last item the vehicle holds (the commander switches to Hold), unless
-  the mission ended by landing.
+  the mission ended by landing;
+* ``descend`` (the failsafe descent without a position, onboard/failsafe.py): first a
+  brake, open loop, against the velocity the vehicle had when it lost its position
+  (``DESCEND_BRAKE_MPS2``, as an attitude reference and as acceleration feed-forward),
+  then level attitude (roll/pitch reference zero, the x/y reference following the
+  estimate so no controller sees a lateral error); the altitude reference falls at a
+  fixed rate from where the vehicle is. Below ``DESCEND_FINAL_M`` (the sonar's range
+  ends at 0.15 m) the reference follows the estimate and asks, as feed-forward, for a
+  gentle downward acceleration (thrust below hover: the vehicle settles, never
+  bounces), and the vehicle counts as landed after the time the remaining height
+  takes at the descent rate plus ``DESCEND_SETTLE_S`` (or when the land detector fires).
 
 Events are appended to ``events`` for the commander and the telemetry endpoint.
 """
@@ -80,6 +90,10 @@ class Navigator:
         self.offboard: Optional[Reference] = None
         self.offboard_t = 0.0
         self.landed = True
+        self._brake_until = 0.0
+        self._brake_a = (0.0, 0.0)
+        self._descend_rate = 0.3
+        self._final_until = None
 
     # -- mission management --------------------------------------------------------
     def set_mission(self, items: list[NavItem]) -> None:
@@ -151,12 +165,15 @@ class Navigator:
         else:
             self.task = "mission"
 
-    def start_land(self, est: Estimate, at: Optional[Vec3] = None) -> None:
-        start = self._ref_pos(est)
+    def start_land(self, est: Estimate, at: Optional[Vec3] = None, alt: Optional[float] = None,
+                   from_estimate: bool = False) -> None:
+        """Land here, or at ``at``'s x/y after flying there (at ``alt``, default the current altitude).
+        The descent starts where the reference is, or (``from_estimate``) where the vehicle is."""
+        start = est.p if from_estimate else self._ref_pos(est)
         self.task = "land"
         self._landed_since = None
         if at is not None and math.dist(at[:2], start[:2]) > self.params.acceptance_m:
-            self._fly_to(est.t, start, (at[0], at[1], start[2]))
+            self._fly_to(est.t, start, (at[0], at[1], start[2] if alt is None else alt))
             self._then_land = True
         else:
             self._then_land = False
@@ -170,10 +187,35 @@ class Navigator:
         self.segment = Ramp(start, target, t, max(d / self.params.land_mps, 0.1))
         self.hold_p = target
 
-    def start_rtl(self, est: Estimate) -> None:
+    def start_rtl(self, est: Estimate, alt: Optional[float] = None) -> None:
+        """Fly home at the current altitude (or at ``alt``, if lower) and land."""
         start = self._ref_pos(est)
-        self.start_land(est, at=(self.home[0], self.home[1], start[2]))
+        alt = None if alt is None or alt >= start[2] else alt
+        self.start_land(est, at=(self.home[0], self.home[1], start[2]), alt=alt)
         self.task = "rtl"
+
+    DESCEND_BRAKE_MPS2 = 1.0
+    DESCEND_BRAKE_MAX_S = 2.0
+    DESCEND_FINAL_M = 0.2
+    DESCEND_FINAL_MPS2 = 1.0
+    DESCEND_SETTLE_S = 1.0
+
+    def start_descend(self, est: Estimate, rate_mps: float) -> None:
+        """The failsafe descent without position: brake, level, down at ``rate_mps`` from here."""
+        self.task = "descend"
+        self._landed_since = None
+        self._then_land = False
+        vx, vy = est.v[0], est.v[1]
+        speed = math.hypot(vx, vy)
+        self._brake_until = est.t + min(speed / self.DESCEND_BRAKE_MPS2, self.DESCEND_BRAKE_MAX_S)
+        self._brake_a = ((-vx / speed * self.DESCEND_BRAKE_MPS2, -vy / speed * self.DESCEND_BRAKE_MPS2)
+                         if speed > 1e-3 else (0.0, 0.0))
+        z0 = est.p[2]
+        target = (est.p[0], est.p[1], self.home[2] - 0.5)
+        self.segment = Ramp((est.p[0], est.p[1], z0), target, est.t, max((z0 - target[2]) / rate_mps, 0.1))
+        self.hold_p = target
+        self._descend_rate = rate_mps
+        self._final_until = None
 
     def set_offboard(self, ref: Reference, t: float) -> None:
         """A new offboard setpoint, received at sensor time ``t``."""
@@ -197,6 +239,8 @@ class Navigator:
             return self._offboard_reference(t)
         if task in ("land", "rtl"):
             return self._land_step(est)
+        if task == "descend":
+            return self._descend_step(est)
         if task == "mission":
             self._mission_step(est)
         elif task in ("takeoff", "mission_takeoff"):
@@ -249,6 +293,44 @@ class Navigator:
             else:
                 self._landed_since = None
         return self._sample(t)
+
+    def _descend_step(self, est: Estimate) -> Reference:
+        t = est.t
+        self._detect_landed(est)
+        z, vz = est.p[2], 0.0
+        if self.segment is not None:
+            p, v, _ = self.segment.sample(t)
+            z, vz = p[2], v[2]
+        psi = self.psi_d
+        ax, ay = self._brake_a if t < self._brake_until else (0.0, 0.0)
+        az = 0.0
+        if self._final_until is None and est.p[2] < self.home[2] + self.DESCEND_FINAL_M:
+            self._final_until = t + self.DESCEND_FINAL_M / self._descend_rate + self.DESCEND_SETTLE_S
+        if self._final_until is not None:
+            z, vz, az = est.p[2], est.v[2], -self.DESCEND_FINAL_MPS2
+            if t >= self._final_until and not self.landed:
+                self.landed = True
+                self.events.append(("landed", -1))
+        phi_d = theta_d = 0.0
+        if ax or ay:   # the tilt that accelerates (ax, ay) at constant altitude, as (4.22)-(4.23)
+            g, yaw = 9.81, est.euler[2]
+            sp, cp = math.sin(yaw), math.cos(yaw)
+            phi_d = math.asin(max(-1.0, min(1.0, (ax * sp - ay * cp) / g)))
+            theta_d = math.asin(max(-1.0, min(1.0, (ax * cp + ay * sp) / (g * math.cos(phi_d)))))
+        return Reference(p=(est.p[0], est.p[1], z), v=(est.v[0], est.v[1], vz), a=(ax, ay, az),
+                         psi=psi, euler=(phi_d, theta_d, psi))
+
+    def _detect_landed(self, est: Estimate) -> None:
+        t = est.t
+        low = est.p[2] < self.home[2] + self.params.land_height_m and abs(est.v[2]) < 0.2
+        if low:
+            if self._landed_since is None:
+                self._landed_since = t
+            elif t - self._landed_since >= self.params.landed_settle_s and not self.landed:
+                self.landed = True
+                self.events.append(("landed", -1))
+        else:
+            self._landed_since = None
 
     def _mission_step(self, est: Estimate) -> None:
         t = est.t

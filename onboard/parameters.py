@@ -9,6 +9,12 @@ The set is fixed at start-up (ground stations cache parameter lists):
   (MAVSDK reads and sets the takeoff altitude through it), ``MPC_XY_CRUISE``,
   ``MPC_ACC_HOR``, ``MPC_Z_VEL_MAX_UP``, ``MPC_LAND_SPEED``, ``NAV_ACC_RAD``,
   ``COM_DISARM_PRFLT``, ``COM_OF_LOSS_T``.
+* Failsafe thresholds and actions (onboard/failsafe.py, docs/failsafes.md), PX4's
+  names where PX4 has the parameter: ``COM_DL_LOSS_T``, ``NAV_DLL_ACT``, ``GF_ACTION``,
+  ``GF_MAX_HOR_DIST``, ``GF_MAX_VER_DIST``, ``COM_POS_FS_DELAY``, ``BAT_LOW_THR``,
+  ``BAT_CRIT_THR``, ``COM_LOW_BAT_ACT``, ``BAT_N_CELLS``, ``BAT_R_INTERNAL``; and this
+  stack's own ``COM_DLL_HOLD_T``, ``FS_DESC_SPEED``, ``COM_DAQ_GAP_T``. They act at once,
+  also in flight.
 * Every controller's gains (REAL32), one per numeric field of its gains dataclass at
   any depth, named ``<PREFIX>_<PATH>`` with units dropped and long paths abbreviated
   to fit 16 characters (``onboard --list-params`` prints the mapping). Setting a gain
@@ -20,9 +26,11 @@ from __future__ import annotations
 import logging
 from typing import Any, Optional
 
+from onboard.battery import BatteryParams
 from onboard.control import registry
 from onboard.control.gains import leaves
 from onboard.estimation.estimator import ATTITUDE_FILTERS
+from onboard.failsafe import FailsafeParams
 from onboard.navigator import NavParams
 from protocol.params import REAL32, ParamRejected, ParamStore
 from pymavlink.dialects.v20 import common as mavlink
@@ -38,6 +46,30 @@ NAV_PARAMS = {  # name: (NavParams field, min, max, description)
     "MPC_Z_VEL_MAX_UP": ("climb_mps", 0.1, 3.0, "climb speed, m/s"),
     "MPC_LAND_SPEED": ("land_mps", 0.1, 2.0, "landing descent speed, m/s"),
     "NAV_ACC_RAD": ("acceptance_m", 0.02, 100.0, "waypoint acceptance radius, m"),
+}
+
+
+#: name: (object, field, type, min, max, description); object "fs" = FailsafeParams, "bat" = BatteryParams
+FAILSAFE_PARAMS = {
+    "COM_DL_LOSS_T": ("fs", "gcs_loss_s", REAL32, 1.0, 300.0, "GCS link loss: no GCS HEARTBEAT for this long, s"),
+    "NAV_DLL_ACT": ("fs", "gcs_loss_action", INT32, 0, 3,
+                    "GCS link loss action: 0 off, 1 hold then land, 2 return, 3 land"),
+    "COM_DLL_HOLD_T": ("fs", "gcs_hold_s", REAL32, 0.0, 300.0, "GCS link loss (NAV_DLL_ACT 1): hold, then land, s"),
+    "COM_POS_FS_DELAY": ("fs", "mocap_loss_s", REAL32, 0.05, 5.0,
+                         "mocap position lost this long: level descent, s"),
+    "FS_DESC_SPEED": ("fs", "descent_mps", REAL32, 0.1, 1.0, "failsafe descent speed without position, m/s"),
+    "COM_DAQ_GAP_T": ("fs", "daq_gap_s", REAL32, 0.02, 5.0,
+                      "DAQ frame gap that makes the estimate stale (reset, land), s"),
+    "GF_ACTION": ("fs", "fence_action", INT32, 0, 5,
+                  "geofence breach: 0 none, 1 warning, 2 hold, 3 return, 4/5 land"),
+    "GF_MAX_HOR_DIST": ("fs", "fence_hor_m", REAL32, 0.0, 10000.0, "geofence radius around home, m (0: none)"),
+    "GF_MAX_VER_DIST": ("fs", "fence_ver_m", REAL32, 0.0, 10000.0, "geofence ceiling over home, m (0: none)"),
+    "BAT_LOW_THR": ("fs", "bat_low", REAL32, 0.0, 0.5, "battery low warning below this charge (0..1)"),
+    "BAT_CRIT_THR": ("fs", "bat_crit", REAL32, 0.0, 0.5, "battery critical below this charge (0..1)"),
+    "COM_LOW_BAT_ACT": ("fs", "bat_action", INT32, 0, 3, "battery critical: 0/1 warning, 2 land, 3 return"),
+    "BAT_N_CELLS": ("bat", "cells", INT32, 1, 12, "battery cells in series"),
+    "BAT_R_INTERNAL": ("bat", "r_internal_ohm", REAL32, 0.0, 1.0,
+                       "battery internal resistance (sag compensation), ohm"),
 }
 
 
@@ -85,6 +117,8 @@ class VehicleParameters:
         self.controller = controller
         self.attitude_filter = attitude_filter
         self.nav = NavParams()
+        self.failsafe = FailsafeParams()
+        self.battery = BatteryParams()
         self.proc = None
         self.store = ParamStore(on_change=self._on_change)
         s = self.store
@@ -96,6 +130,8 @@ class VehicleParameters:
             s.add(name, REAL32, getattr(self.nav, field), lo, hi, doc)
         s.add("COM_DISARM_PRFLT", REAL32, 10.0, 1.0, 120.0, "auto-disarm if no takeoff, s")
         s.add("COM_OF_LOSS_T", REAL32, 1.0, 0.1, 10.0, "offboard setpoint timeout, s")
+        for name, (obj, field, typ, lo, hi, doc) in FAILSAFE_PARAMS.items():
+            s.add(name, typ, getattr(self._fs_obj(obj), field), lo, hi, doc)
         # gains of every controller, under its registry prefix
         self._gain_params: dict[str, tuple[str, str]] = {}   # param id -> (controller, gains path)
         for cname in registry.names():
@@ -106,6 +142,9 @@ class VehicleParameters:
                     continue
                 s.add(pname, REAL32, default, description=f"{cname} gain {path}")
                 self._gain_params[pname] = (cname, path)
+
+    def _fs_obj(self, obj: str):
+        return self.failsafe if obj == "fs" else self.battery
 
     # -- reading ------------------------------------------------------------------------
     def get(self, name: str):
@@ -152,6 +191,9 @@ class VehicleParameters:
     def _on_change(self, name: str, value) -> None:
         if name in NAV_PARAMS:
             setattr(self.nav, NAV_PARAMS[name][0], float(value))
+        elif name in FAILSAFE_PARAMS:
+            obj, field, typ = FAILSAFE_PARAMS[name][:3]
+            setattr(self._fs_obj(obj), field, int(value) if typ == INT32 else float(value))
         elif name == "CTRL_TYPE":
             cname = registry.by_type(int(value))
             if self._armed():

@@ -30,11 +30,12 @@ import os
 from typing import Optional
 
 from onboard.control.base import Controller, Estimate, Reference
+from onboard.failsafe import SOURCES as FAILSAFE_SOURCES
 from onboard.vehicle import FrameRecord
 from protocol.flightlog import FlightLogWriter
 
-TASKS = ["idle", "takeoff", "mission_takeoff", "mission", "hold", "land", "rtl", "offboard"]
-EVENTS = ["reached", "current", "mission_done", "landed", "takeoff_done"]
+TASKS = ["idle", "takeoff", "mission_takeoff", "mission", "hold", "land", "rtl", "offboard", "descend"]
+EVENTS = ["reached", "current", "mission_done", "landed", "takeoff_done", "failsafe"]
 
 BASE_COLUMNS = (
     [("t", "<f8"), ("time_usec", "<u8")]
@@ -53,6 +54,9 @@ BASE_COLUMNS = (
     + [(f"pwm{i}", "<f8") for i in range(1, 5)]
     + [("saturated", "u1"), ("armed", "u1"), ("mode", "<u4"), ("task", "u1"),
        ("nav_current", "<u2"), ("events", "u1"), ("inputs", "<u4")]
+    # failsafes (onboard/failsafe.py): the one in force (index into meta.failsafes, 0 none),
+    # and the battery reading of the frame (NaN in frames without one)
+    + [("failsafe", "u1"), ("battery_v", "<f8"), ("battery_a", "<f8")]
 )
 
 MAX_TERMS = 64
@@ -137,7 +141,7 @@ class FlightRecorder:
         self.path = path
         self.terms = list(terms)
         self.inputs = inputs
-        meta = dict(meta, tasks=TASKS, events=EVENTS, terms=self.terms)
+        meta = dict(meta, tasks=TASKS, events=EVENTS, terms=self.terms, failsafes=list(FAILSAFE_SOURCES))
         if inputs is not None:
             meta["inputs_log"] = os.path.basename(inputs.path)
         self.writer = FlightLogWriter(path, BASE_COLUMNS + [(f"term_{k}", "<f8") for k in self.terms], meta)
@@ -156,7 +160,8 @@ class FlightRecorder:
                 *e.p, *e.v, *e.euler, *e.rates, *e.thrust_att, e.thrust_z,
                 *r.p, *r.v, r.psi, *ed, *u, *rec.pwm,
                 int(rec.saturated), int(armed), mode, TASKS.index(task) if task in TASKS else 255,
-                nav_current, ev, self.inputs.records if self.inputs is not None else 0]
+                nav_current, ev, self.inputs.records if self.inputs is not None else 0,
+                rec.failsafe, f.battery_v, f.battery_a]
         vals += [float(terms.get(k, math.nan)) for k in self.terms]
         self.writer.write(vals)
         if self.inputs is not None:

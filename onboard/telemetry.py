@@ -163,3 +163,21 @@ def protocol_version() -> mavlink.MAVLink_protocol_version_message:
 
 def statustext(severity: int, text: str) -> mavlink.MAVLink_statustext_message:
     return mavlink.MAVLink_statustext_message(severity, text.encode()[:50])
+
+def battery_fields(monitor) -> tuple[int, int, int]:
+    """(voltage mV, current cA, remaining %) for SYS_STATUS from an
+    onboard.battery.BatteryMonitor; UINT16_MAX / -1 / -1 where unknown (MAVLink's values)."""
+    if monitor is None or monitor.remaining is None:
+        return 65535, -1, -1
+    mv = max(0, min(65534, int(round(monitor.voltage * 1000.0))))
+    ca = int(round(monitor.current * 100.0)) if math.isfinite(monitor.current) else -1
+    return mv, max(-1, min(32767, ca)), max(0, min(100, int(round(100.0 * monitor.remaining))))
+
+
+def battery_status(monitor) -> mavlink.MAVLink_battery_status_message:
+    """BATTERY_STATUS of the flight pack (id 0): voltage in cell 0 (others UINT16_MAX),
+    current, the estimated remaining charge; consumed charge and energy unknown (-1)."""
+    mv, ca, pct = battery_fields(monitor)
+    return mavlink.MAVLink_battery_status_message(
+        0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, [mv] + [65535] * 9,
+        ca, -1, -1, pct)

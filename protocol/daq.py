@@ -6,9 +6,18 @@ MAVLink HIL messages, in this order, usually in one datagram:
 1. DISTANCE_SENSOR  sonar range (cm, MAV_SENSOR_ORIENTATION_PITCH_270 = down);
    signal_quality 100 when valid, 1 when out of range;
 2. ATT_POS_MOCAP    motion-capture position (NED) and attitude quaternion (FRD->NED);
-3. HIL_SENSOR       IMU: specific force (m/s^2), body rates (rad/s), magnetic field
+3. BATTERY_STATUS   optional, in some frames only (the sitl sends it at 10 Hz): the
+                    pack voltage in ``voltages[0]`` (mV; the other cells UINT16_MAX)
+                    and the current in ``current_battery`` (cA, -1 = not measured),
+                    as a power module on the DAQ measures them; ``battery_remaining``
+                    is -1 (the vehicle estimates the charge from the voltage);
+4. HIL_SENSOR       IMU: specific force (m/s^2), body rates (rad/s), magnetic field
                     (gauss), all FRD; ``time_usec`` is the frame's sim time and the
                     arrival of HIL_SENSOR completes the frame.
+
+Frames without BATTERY_STATUS are the pre-battery format, byte for byte, and a
+decoder that does not know the message skips it (it carries no time stamp: it
+belongs to the frame whose HIL_SENSOR follows it).
 
 The onboard process answers every frame with exactly one HIL_ACTUATOR_CONTROLS
 carrying the same ``time_usec``: controls[0..3] = motor PWM v_1..v_4 (the thesis's
@@ -40,7 +49,11 @@ DAQ_FAST_CODEC = FastCodec([
     mavlink.MAVLink_distance_sensor_message,
     mavlink.MAVLink_att_pos_mocap_message,
     mavlink.MAVLink_hil_actuator_controls_message,
+    mavlink.MAVLink_battery_status_message,
 ])
+
+UINT16_MAX = 65535
+_NO_CELLS = [UINT16_MAX] * 9
 
 
 @dataclass
@@ -56,10 +69,16 @@ class SensorFrame:
     mocap_p: tuple[float, float, float] = (0.0, 0.0, 0.0)       # position, m, ENU
     mocap_euler: tuple[float, float, float] = (0.0, 0.0, 0.0)   # phi, theta, psi
     mocap_valid: bool = False
+    battery_v: float = math.nan              # pack voltage, V (NaN: no battery reading in this frame)
+    battery_a: float = math.nan              # pack current, A (NaN: not measured)
 
     @property
     def t(self) -> float:
         return self.time_usec * 1e-6
+
+    @property
+    def battery_valid(self) -> bool:
+        return math.isfinite(self.battery_v)
 
 
 @dataclass
@@ -90,6 +109,8 @@ def sensor_messages(f: SensorFrame) -> list:
         q = frames.quat_from_euler(*frames.euler_to_ned(*f.mocap_euler))
         out.append(mavlink.MAVLink_att_pos_mocap_message(
             f.time_usec, list(q), n, e, d, [math.nan] + [0.0] * 20))
+    if f.battery_valid:
+        out.append(mavlink.MAVLink_battery_status_message(*_battery_fields(f)))
     ax, ay, az = frames.flu_to_frd(f.accel)
     gx, gy, gz = frames.flu_to_frd(f.gyro)
     mx, my, mz = frames.flu_to_frd(f.mag)
@@ -98,6 +119,21 @@ def sensor_messages(f: SensorFrame) -> list:
         f.time_usec, ax, ay, az, gx, gy, gz, mx, my, mz, _pressure_hpa(alt), 0.0, alt, 20.0,
         HIL_SENSOR_FIELDS, 0))
     return out
+
+
+def _battery_fields(f: SensorFrame) -> tuple:
+    """BATTERY_STATUS constructor values for the frame's battery reading."""
+    mv = max(0, min(UINT16_MAX - 1, int(round(f.battery_v * 1000.0))))
+    ca = -1 if not math.isfinite(f.battery_a) else max(-32768, min(32767, int(round(f.battery_a * 100.0))))
+    return (0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767,
+            [mv] + _NO_CELLS, ca, -1, -1, -1, 0, 0, [0, 0, 0, 0], 0, 0)
+
+
+def _battery_reading(voltages0: int, current_ca: int) -> Optional[tuple[float, float]]:
+    """BATTERY_STATUS fields -> (V, A), or None when the voltage is unknown."""
+    if voltages0 >= UINT16_MAX:
+        return None
+    return voltages0 * 0.001, (current_ca * 0.01 if current_ca >= 0 else math.nan)
 
 
 _NAN_COV21 = [math.nan] + [0.0] * 20
@@ -119,6 +155,8 @@ def encode_sensor_frame(codec, f: SensorFrame) -> bytes:
         q = frames.quat_from_euler(*frames.euler_to_ned(*f.mocap_euler))
         out += fc.pack_fields(codec, mavlink.MAVLink_att_pos_mocap_message,
                               f.time_usec, q, n, e, d, _NAN_COV21)
+    if f.battery_valid:
+        out += fc.pack_fields(codec, mavlink.MAVLink_battery_status_message, *_battery_fields(f))
     a, g, m = f.accel, f.gyro, f.mag
     alt = f.mocap_p[2]
     out += fc.pack_fields(codec, mavlink.MAVLink_hil_sensor_message,
@@ -164,11 +202,14 @@ _P_DIST = struct.Struct("<IHHHBBBBff4fB")
 _P_MOCAP = struct.Struct("<Q4ffff21f")
 _P_HIL = struct.Struct("<QfffffffffffffIB")
 _P_ACT = struct.Struct("<QQ16fB")
+_P_BAT = mavlink.MAVLink_battery_status_message.unpacker   # wire order: consumed, energy, temp, V[10], I, ...
 _CRC_EXTRA = {mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: bytes((mavlink.MAVLink_distance_sensor_message.crc_extra,)),
               mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP: bytes((mavlink.MAVLink_att_pos_mocap_message.crc_extra,)),
               mavlink.MAVLINK_MSG_ID_HIL_SENSOR: bytes((mavlink.MAVLink_hil_sensor_message.crc_extra,)),
               mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
-                  bytes((mavlink.MAVLink_hil_actuator_controls_message.crc_extra,))}
+                  bytes((mavlink.MAVLink_hil_actuator_controls_message.crc_extra,)),
+              mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
+                  bytes((mavlink.MAVLink_battery_status_message.crc_extra,))}
 
 
 def _payload(buf: bytes, pos: int, msgid: int, size: int) -> Optional[tuple[bytes, int, int]]:
@@ -190,7 +231,8 @@ def _payload(buf: bytes, pos: int, msgid: int, size: int) -> Optional[tuple[byte
 
 def decode_sensor_datagram(buf: bytes, sysid: Optional[int] = None) -> Optional[SensorFrame]:
     """The 200 Hz fast path: a buffer holding exactly one sensor frame as sent by
-    ``encode_sensor_frame`` (DISTANCE_SENSOR, optional ATT_POS_MOCAP, HIL_SENSOR) ->
+    ``encode_sensor_frame`` (DISTANCE_SENSOR, optional ATT_POS_MOCAP, optional
+    BATTERY_STATUS, HIL_SENSOR) ->
     SensorFrame, with the checks of SensorFrameAssembler. None for anything else --
     the caller then parses the bytes generically."""
     r = _payload(buf, 0, mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, _P_DIST.size)
@@ -206,6 +248,12 @@ def decode_sensor_datagram(buf: bytes, sysid: Optional[int] = None) -> Optional[
         m = _P_MOCAP.unpack(r[0])
         pos = r[1]
         mocap = (m[0], _mocap(m[5], m[6], m[7], m[1:5]))
+    battery = None
+    r = _payload(buf, pos, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, _P_BAT.size)
+    if r is not None:
+        b = _P_BAT.unpack(r[0])
+        pos = r[1]
+        battery = _battery_reading(b[3], b[13])
     r = _payload(buf, pos, mavlink.MAVLINK_MSG_ID_HIL_SENSOR, _P_HIL.size)
     if r is None or r[1] != len(buf):
         return None
@@ -221,6 +269,8 @@ def decode_sensor_datagram(buf: bytes, sysid: Optional[int] = None) -> Optional[
     if mocap is not None and mocap[0] == t and mocap[1] is not None:
         f.mocap_p, f.mocap_euler = mocap[1]
         f.mocap_valid = True
+    if battery is not None:
+        f.battery_v, f.battery_a = battery
     return f
 
 
@@ -253,6 +303,7 @@ class SensorFrameAssembler:
     def __init__(self) -> None:
         self._sonar: Optional[tuple[int, float, bool]] = None
         self._mocap: Optional[tuple[int, tuple, tuple]] = None
+        self._battery: Optional[tuple[float, float]] = None
         self.rejected = 0
 
     def add(self, msg) -> Optional[SensorFrame]:
@@ -267,6 +318,8 @@ class SensorFrameAssembler:
                 self._mocap = None
                 return None
             self._mocap = (msg.time_usec,) + m
+        elif mid == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
+            self._battery = _battery_reading(msg.voltages[0], msg.current_battery)
         elif mid == mavlink.MAVLINK_MSG_ID_HIL_SENSOR:
             vals = (msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro,
                     msg.xmag, msg.ymag, msg.zmag)
@@ -282,6 +335,8 @@ class SensorFrameAssembler:
                 f.sonar_m, f.sonar_valid = self._sonar[1], self._sonar[2]
             if self._mocap is not None and self._mocap[0] == t:
                 f.mocap_p, f.mocap_euler, f.mocap_valid = self._mocap[1], self._mocap[2], True
-            self._sonar = self._mocap = None
+            if self._battery is not None:
+                f.battery_v, f.battery_a = self._battery
+            self._sonar = self._mocap = self._battery = None
             return f
         return None

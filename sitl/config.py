@@ -21,6 +21,23 @@ Example (every key optional)::
     [sensors]
     noise = true
 
+    [battery]                     # the flight pack (sitl/battery.py); reported on the DAQ link
+    capacity_mah = 5000.0
+    initial_soc = 1.0             # a low value starts the flight on a nearly empty pack
+    cells = 3
+    r_internal_ohm = 0.03
+    enabled = true
+
+    [daq]
+    watchdog_s = 0.25             # no actuator answer for this long: motors to zero (0 = off)
+
+    [[fault]]                     # injected faults (docs/failsafes.md), any number
+    kind = "mocap_loss"           # mocap_loss: no ATT_POS_MOCAP in the frames;
+                                  # daq_gap: no frames at all (the onboard side sees a gap)
+    at_s = 8.0                    # sim time it starts
+    duration_s = 5.0              # how long (default: to the end; daq_gap needs it)
+    vehicle = 0                   # which vehicle (default: every one)
+
 Unknown keys and ill-typed values are refused with a message naming the key.
 """
 
@@ -32,6 +49,7 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from sitl.battery import BatterySpec
 from sitl.qball import QballParams, WindField
 from sitl.sensors import SensorSpec
 
@@ -49,6 +67,24 @@ class VehicleSpawn:
     yaw_rad: float = 0.0
 
 
+FAULT_KINDS = ("mocap_loss", "daq_gap")
+DEFAULT_DAQ_WATCHDOG_S = 0.25
+
+
+@dataclass(frozen=True)
+class Fault:
+    """An injected fault: ``kind`` for vehicle ``vehicle`` (None: all) during [at_s, at_s + duration_s)."""
+
+    kind: str
+    at_s: float
+    duration_s: float = math.inf
+    vehicle: int | None = None
+
+    def active(self, t_s: float, vehicle: int) -> bool:
+        return ((self.vehicle is None or self.vehicle == vehicle)
+                and self.at_s <= t_s < self.at_s + self.duration_s)
+
+
 @dataclass
 class WorldConfig:
     params: list[QballParams] = field(default_factory=list)
@@ -56,6 +92,9 @@ class WorldConfig:
     roles: list[str] = field(default_factory=list)   # fixed-wing: Table 6.1 speed limits by role
     wind: WindField = field(default_factory=WindField)
     sensors: SensorSpec = field(default_factory=SensorSpec)
+    battery: BatterySpec = field(default_factory=BatterySpec)
+    daq_watchdog_s: float = DEFAULT_DAQ_WATCHDOG_S
+    faults: list[Fault] = field(default_factory=list)
 
 
 _PLANT_KEYS = {f.name for f in fields(QballParams)}
@@ -106,7 +145,7 @@ def _plant_overrides(base: QballParams, table: dict, where: str) -> QballParams:
 
 
 def world_from_dict(doc: dict, n_vehicles: int) -> WorldConfig:
-    unknown = set(doc) - {"plant", "vehicle", "wind", "sensors"}
+    unknown = set(doc) - {"plant", "vehicle", "wind", "sensors", "battery", "daq", "fault"}
     if unknown:
         raise ConfigError(f"unknown section(s): {', '.join(sorted(unknown))}")
     base = _plant_overrides(QballParams(), doc.get("plant", {}), "plant")
@@ -145,7 +184,73 @@ def world_from_dict(doc: dict, n_vehicles: int) -> WorldConfig:
     if not isinstance(sens.get("noise", True), bool):
         raise ConfigError("sensors.noise: expected true or false")
     w.sensors = SensorSpec(noise=sens.get("noise", True))
+    w.battery = _battery(doc.get("battery", {}))
+    daq = doc.get("daq", {})
+    if not isinstance(daq, dict):
+        raise ConfigError("daq: expected a table")
+    for k in daq:
+        if k != "watchdog_s":
+            raise ConfigError(f"daq.{k}: unknown key")
+    w.daq_watchdog_s = _num(daq.get("watchdog_s", DEFAULT_DAQ_WATCHDOG_S), "daq.watchdog_s")
+    if w.daq_watchdog_s < 0:
+        raise ConfigError("daq.watchdog_s: must be >= 0 (0 turns the watchdog off)")
+    w.faults = _faults(doc.get("fault", []), n_vehicles)
     return w
+
+
+def _battery(table: Any) -> BatterySpec:
+    if not isinstance(table, dict):
+        raise ConfigError("battery: expected a table")
+    kw: dict[str, Any] = {}
+    names = {f.name for f in fields(BatterySpec)}
+    for k, v in table.items():
+        if k not in names:
+            raise ConfigError(f"battery.{k}: unknown key")
+        if k == "enabled":
+            if not isinstance(v, bool):
+                raise ConfigError("battery.enabled: expected true or false")
+            kw[k] = v
+        elif k == "cells":
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError("battery.cells: expected an integer")
+            kw[k] = v
+        else:
+            kw[k] = _num(v, f"battery.{k}")
+    spec = BatterySpec(**kw)
+    try:
+        spec.validate()
+    except ValueError as exc:
+        raise ConfigError(f"battery: {exc}") from None
+    return spec
+
+
+def _faults(entries: Any, n_vehicles: int) -> list[Fault]:
+    if not isinstance(entries, list):
+        raise ConfigError("fault: expected an array of tables [[fault]]")
+    out = []
+    for i, t in enumerate(entries):
+        where = f"fault[{i}]"
+        if not isinstance(t, dict):
+            raise ConfigError(f"{where}: expected a table")
+        for k in t:
+            if k not in ("kind", "at_s", "duration_s", "vehicle"):
+                raise ConfigError(f"{where}.{k}: unknown key")
+        kind = t.get("kind")
+        if kind not in FAULT_KINDS:
+            raise ConfigError(f"{where}.kind: must be one of {', '.join(FAULT_KINDS)}")
+        if "at_s" not in t:
+            raise ConfigError(f"{where}.at_s: required")
+        at = _num(t["at_s"], f"{where}.at_s")
+        dur = _num(t["duration_s"], f"{where}.duration_s") if "duration_s" in t else math.inf
+        if at < 0 or dur <= 0:
+            raise ConfigError(f"{where}: at_s must be >= 0 and duration_s > 0")
+        if kind == "daq_gap" and not math.isfinite(dur):
+            raise ConfigError(f"{where}.duration_s: a daq_gap needs a duration")
+        veh = t.get("vehicle")
+        if veh is not None and (isinstance(veh, bool) or not isinstance(veh, int) or not 0 <= veh < n_vehicles):
+            raise ConfigError(f"{where}.vehicle: must be a vehicle index in 0..{n_vehicles - 1}")
+        out.append(Fault(kind, at, dur, veh))
+    return out
 
 
 def load_world(path: str | None, n_vehicles: int) -> WorldConfig:

@@ -15,6 +15,14 @@ Timing model (docs/architecture.md):
   a clear error (exit code 3), never a hang.
 * **Real time**: frames are paced by the wall clock at 200 Hz times ``speed``; the
   host never waits, a late answer just holds the last PWM (as hardware would).
+* **DAQ watchdog** (both modes): a vehicle that has answered once and then sends no
+  answer for ``watchdog_s`` of sim time gets its motors set to zero until its next
+  answer, as the real Qball DAQ does when its host stops talking (docs/failsafes.md).
+  In lockstep this only happens during an injected ``daq_gap`` fault, when the host
+  stops sending that vehicle frames and does not wait for it.
+* **Faults** from the world file (sitl/config.py ``[[fault]]``): ``mocap_loss`` drops
+  ATT_POS_MOCAP from the frames, ``daq_gap`` sends no frames at all; the battery model
+  (sitl/battery.py) is drained by the applied PWM and reported in the frames at 10 Hz.
 
 The clock link (udp 4555 by default) carries, per tick, ground truth for every
 vehicle (LOCAL_POSITION_NED and ATTITUDE, sent under that vehicle's system id;
@@ -40,6 +48,8 @@ from protocol import frames
 from protocol.daq import decode_actuator, decode_actuator_datagram, encode_sensor_frame
 from protocol.flightlog import FlightLogWriter
 from protocol.links import Link
+from sitl.battery import Battery
+from sitl.config import Fault
 from sitl.qball import N_STATES, QballPlant
 from sitl.sensors import SensorSuite
 
@@ -62,6 +72,10 @@ class SimVehicle:
     armed: bool = False
     answered_usec: int = -1
     rejected: int = 0
+    battery: Optional[Battery] = None
+    faults: list[Fault] = field(default_factory=list)
+    silent: bool = False          # this frame was not sent (an injected DAQ gap)
+    cut: bool = False             # the DAQ watchdog has the motors off
 
     @property
     def sysid(self) -> int:
@@ -91,6 +105,7 @@ class SitlHost:
     startup_timeout_s: float = 60.0
     duration_s: Optional[float] = None
     truth_log: Optional[FlightLogWriter] = None
+    watchdog_s: float = 0.25
     stats: HostStats = field(default_factory=HostStats)
 
     def __post_init__(self) -> None:
@@ -196,10 +211,56 @@ class SitlHost:
             st = self.plant.state(v.index)
             frame = v.sensors.sample(t, st, self.plant.acceleration(v.index),
                                      self.plant.params[v.index].gravity_mps2)
+            if v.faults or v.battery is not None:
+                self._inject(v, frame)
+                if v.silent:
+                    continue
             buf = encode_sensor_frame(v.link.codec, frame)
             self._last_bytes[v.index] = buf
             v.link.send_bytes(buf)
         self.stats.frames += 1
+
+    def _inject(self, v: SimVehicle, frame) -> None:
+        """Faults and the battery reading of this frame (world file ``[[fault]]``, ``[battery]``)."""
+        t_s = self.t_usec * 1e-6
+        silent = False
+        for f in v.faults:
+            if f.active(t_s, v.index):
+                if f.kind == "mocap_loss":
+                    frame.mocap_valid = False
+                elif f.kind == "daq_gap":
+                    silent = True
+        if silent != v.silent:
+            log.info("vehicle %d: DAQ frames %s at t=%.3f s (injected fault)", v.sysid,
+                     "stopped" if silent else "resumed", t_s)
+        v.silent = silent
+        b = v.battery
+        if b is not None and self.k % max(1, int(round(200.0 / b.spec.report_hz))) == 0:
+            frame.battery_v, frame.battery_a = b.voltage, b.current
+
+    def _watchdog(self) -> None:
+        """Motors to zero for a vehicle silent for longer than ``watchdog_s`` (sim time)."""
+        if self.watchdog_s <= 0:
+            return
+        limit = int(round(self.watchdog_s * 1e6))
+        for v in self.vehicles:
+            late = v.answered_usec >= 0 and self.t_usec - v.answered_usec > limit
+            if late and not v.cut:
+                log.warning("vehicle %d: no actuator answer for %.3f s at t=%.3f s: motors off (DAQ watchdog)",
+                            v.sysid, (self.t_usec - v.answered_usec) * 1e-6, self.t_usec * 1e-6)
+            elif v.cut and not late:
+                log.info("vehicle %d: actuator answers again at t=%.3f s: motors on", v.sysid, self.t_usec * 1e-6)
+            v.cut = late
+            if late:
+                v.pwm = (0.0, 0.0, 0.0, 0.0)
+
+    def _step(self) -> None:
+        """Integrate [t_k, t_k+1) with every vehicle's PWM; drain the batteries with it."""
+        dt = DT_USEC * 1e-6
+        for v in self.vehicles:
+            if v.battery is not None:
+                v.battery.step(v.pwm, dt)
+        self.plant.step([v.pwm for v in self.vehicles], dt)
 
     def _log_truth(self) -> None:
         if self.truth_log is None:
@@ -246,7 +307,7 @@ class SitlHost:
         start = last_send = time.monotonic()
         limit = self.startup_timeout_s if self.k == 0 else self.timeout_s
         while not self._stop:
-            pending = [v for v in self.vehicles if v.answered_usec != t]
+            pending = [v for v in self.vehicles if v.answered_usec != t and not v.silent]
             if not pending:
                 return
             now = time.monotonic()
@@ -294,10 +355,11 @@ class SitlHost:
                 break
             if self.clock is not None and self.clock_clients and self.k % self.tick_every == 0:
                 self._wait_clock()
+            self._watchdog()
             self._log_truth()
             if end_k is not None and self.k >= end_k:
                 break
-            self.plant.step([v.pwm for v in self.vehicles], DT_USEC * 1e-6)
+            self._step()
             self.k += 1
 
     # -- real time ------------------------------------------------------------------
@@ -321,10 +383,11 @@ class SitlHost:
                 if rem <= 0:
                     break
                 self._poll(rem)
+            self._watchdog()
             self._log_truth()
             if end_k is not None and self.k >= end_k:
                 break
-            self.plant.step([v.pwm for v in self.vehicles], DT_USEC * 1e-6)
+            self._step()
             self.k += 1
 
 

@@ -18,6 +18,7 @@ from protocol.flightlog import FlightLogWriter
 from protocol.links import LinkURLError, open_link
 from protocol.ports import PortPlan
 from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
+from sitl.battery import Battery
 from sitl.config import ConfigError, load_world
 from sitl.host import TRUTH_COLUMNS, LockstepTimeout, SimVehicle, SitlHost
 from sitl.fixedwing import FixedWingFleet, FixedWingParams
@@ -95,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.type == "fixedwing" and p[2] <= 0.0:
                 p = (p[0], p[1], FIXEDWING_DEFAULT_ALT_M)   # aircraft spawn in flight
             plant.set_state(i, p=p, euler=(0.0, 0.0, s.yaw_rad))
-            vehicles.append(SimVehicle(i, link, SensorSuite(world.sensors, args.seed, i)))
+            battery = Battery(world.battery) if args.type == "quad" and world.battery.enabled else None
+            vehicles.append(SimVehicle(i, link, SensorSuite(world.sensors, args.seed, i), battery=battery,
+                                       faults=[f for f in world.faults if f.vehicle in (None, i)]))
         clock = None
         if args.clock or args.wait_clock:
             clock = open_link(f"udpin:{ports.host}:{ports.clock}", source_system=SITL_SYSID,
@@ -109,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
                                 meta={"source": "sitl", "seed": args.seed, "vehicles": args.vehicles})
     host = SitlHost(plant, vehicles, lockstep=args.lockstep, speed=args.speed, clock=clock,
                     wait_clock=args.wait_clock, tick_every=max(1, int(round(200 / args.tick_hz))),
-                    timeout_s=args.timeout, duration_s=args.duration, truth_log=truth)
+                    timeout_s=args.timeout, duration_s=args.duration, truth_log=truth,
+                    watchdog_s=world.daq_watchdog_s)
     host.install_signal_handlers()
     log.info("%d vehicle(s), %s, seed %d; DAQ on %s", args.vehicles,
              "lockstep" if args.lockstep else f"real time x{args.speed:g}", args.seed,

@@ -15,7 +15,21 @@
   range, from motion capture otherwise; x/y position from motion capture; all
   fused with the accelerometer by constant-gain filters (position.py);
 * thrust states T/K of model (3.1): the Kalman filter's third state for roll/pitch,
-  the motor-lag model (2.4) driven by the applied input for yaw and altitude.
+  the motor-lag model (2.4) driven by the applied input for yaw and altitude;
+* without motion capture in flight (the mocap-loss failsafe, onboard/failsafe.py) x/y
+  are only predicted, their acceleration fading to zero (``MOCAP_LOSS_ACCEL_TAU_S``:
+  the velocity then held); roll/pitch restart from the last motion-capture attitude
+  and are propagated with the gyro (the filters get the gyro-propagated tilt as their
+  angle measurement: with no acceleration estimate to remove, a flying quadrotor's
+  accelerometer reads "level" at any tilt); altitude stays on the sonar, and below its
+  range the vertical acceleration comes from the accelerometer (R f_b - g e_z), with
+  the floor z = 0 as a bound.
+
+In flight, the accelerometer tilt is used only while the gravity it recovers has a
+plausible size (``ACCEL_GATE``, 0.7-1.3 g); otherwise (free fall after the DAQ
+watchdog cut the motors, a crash) roll/pitch are propagated with the gyro for that
+frame. ``reset(from_mocap=True)`` (the DAQ-gap failsafe) re-initialises roll/pitch
+from the motion-capture attitude instead of the accelerometer.
 
 Only sensor time is used.
 """
@@ -34,6 +48,8 @@ from protocol.daq import SensorFrame
 from protocol.frames import wrap_pi
 
 ATTITUDE_FILTERS = ("kalman", "complementary")
+MOCAP_LOSS_ACCEL_TAU_S = 0.3   # without mocap the x/y acceleration estimate fades with this time constant
+ACCEL_GATE = (0.7, 1.3)        # the tilt (3.10) is used only while |f_b - R^T a| is within these times g
 
 
 @dataclass(frozen=True)
@@ -64,8 +80,10 @@ class StateEstimator:
         self.axes = [AxisKF(ts, g_mocap) for _ in range(3)]
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, from_mocap: bool = False) -> None:
         self._initialised = False
+        self._init_from_mocap = from_mocap
+        self._mocap_att: tuple[float, float] | None = None   # the last frame's mocap roll/pitch
         self.psi = 0.0
         self.thrust = [0.0, 0.0, 0.0, 0.0]    # T_phi, T_theta, T_psi, T_z over K
         self.t_last: float | None = None
@@ -74,6 +92,8 @@ class StateEstimator:
 
     def _initialise(self, f: SensorFrame) -> None:
         phi_a, theta_a = tilt_from_accel(*f.accel)
+        if self._init_from_mocap and f.mocap_valid:
+            phi_a, theta_a = f.mocap_euler[0], f.mocap_euler[1]
         for k, ang in zip((self.kf[0], self.kf[1]), (phi_a, theta_a)):
             k.reset(ang, 0.0)
         self.cf[0].reset(phi_a)
@@ -102,6 +122,10 @@ class StateEstimator:
         if f.mocap_valid:
             self.axes[0].correct(f.mocap_p[0])
             self.axes[1].correct(f.mocap_p[1])
+        else:
+            decay = math.exp(-dt / MOCAP_LOSS_ACCEL_TAU_S)
+            self.axes[0].a *= decay
+            self.axes[1].a *= decay
         phi0, theta0, psi0 = self.est.euler
         tilt = math.cos(phi0) * math.cos(theta0)
         self.sonar_used = f.sonar_valid and tilt > 0.7
@@ -109,6 +133,14 @@ class StateEstimator:
             self.axes[2].correct(f.sonar_m * tilt, self._g_sonar)
         elif f.mocap_valid:
             self.axes[2].correct(f.mocap_p[2])
+        else:
+            # no vertical measurement: the accelerometer's world-z specific force minus g
+            a = f.accel
+            z = self.axes[2]
+            z.a = (-math.sin(theta0) * a[0] + math.cos(theta0) * math.sin(phi0) * a[1]
+                   + math.cos(theta0) * math.cos(phi0) * a[2] - self.params.gravity_mps2)
+            if z.p < 0.0:   # the floor (z = 0): the vehicle rests on it, it never goes through
+                z.p, z.v, z.a = 0.0, max(z.v, 0.0), max(z.a, 0.0)
         # roll/pitch
         gb = f.accel
         if self.params.accel_compensation and not self.est.on_ground:
@@ -117,6 +149,23 @@ class StateEstimator:
         phi_a, theta_a = tilt_from_accel(*gb)
         p_, q_, r_ = f.gyro
         dphi_m, dtheta_m, dpsi_m = euler_rates(p_, q_, r_, phi0, theta0)
+        gn2 = gb[0] * gb[0] + gb[1] * gb[1] + gb[2] * gb[2]
+        g2 = self.params.gravity_mps2 ** 2
+        gravity_seen = ACCEL_GATE[0] ** 2 * g2 <= gn2 <= ACCEL_GATE[1] ** 2 * g2
+        if (not f.mocap_valid or not gravity_seen) and not self.est.on_ground:
+            # no acceleration to take out of the accelerometer: in flight it would read
+            # "level" whatever the tilt; the filters get the gyro-propagated tilt instead,
+            # from the last motion-capture attitude (more accurate than the filters' own)
+            if self._mocap_att is not None:
+                phi0, theta0 = self._mocap_att
+                self._mocap_att = None
+                for k, ang in zip(self.kf, (phi0, theta0)):
+                    k.set_angle(ang)
+                for c, ang in zip(self.cf, (phi0, theta0)):
+                    c.reset(ang)
+            phi_a, theta_a = phi0 + dt * dphi_m, theta0 + dt * dtheta_m
+        if f.mocap_valid:
+            self._mocap_att = (f.mocap_euler[0], f.mocap_euler[1])
         if self.params.attitude_filter == "kalman":
             phi, dphi, tphi = self.kf[0].step(u_prev[0], phi_a, dphi_m)
             theta, dtheta, ttheta = self.kf[1].step(u_prev[1], theta_a, dtheta_m)

@@ -124,6 +124,13 @@ class AttitudeKF:
         self.x = [x0, x1, x2]
         return x0, x1, x2
 
+    def set_angle(self, angle: float) -> None:
+        """Overwrite the angle state (rate, thrust and covariance kept): a better fix from
+        elsewhere, e.g. the last motion-capture attitude when the accelerometer is unusable."""
+        self.x[0] = angle
+        if self.backend == "filterpy":
+            self._kf.x[0, 0] = angle
+
     @property
     def P(self) -> np.ndarray:
         if self.backend == "filterpy":
