@@ -11,6 +11,7 @@
     gcs param list | get NAME | set NAME VALUE   [--vehicle I]
     gcs status [--vehicle I]
     gcs log replay FILE.tlog [--speed X] | rerun FILE.qlog | plot FILE... -o DIR | summary FILE...
+    gcs keys generate --vehicle I | --vehicles N | list | show --vehicle I | remove
 
 Vehicles are numbered from 0 (MAVLink system id = index + 1). One-shot commands talk
 to a running vehicle through its ground-station port 18570+i from an ephemeral port.
@@ -33,6 +34,7 @@ from typing import Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from gcs import keys as keystore
 from gcs import missions
 from gcs.launcher import Swarm, SwarmSpec, stop_recorded, state_path
 from gcs.session import VehicleSession
@@ -54,13 +56,34 @@ class CliError(Exception):
 
 # --- helpers ----------------------------------------------------------------------------------
 
+def _signing_key(args, sysid: int) -> Optional[bytes]:
+    try:
+        return keystore.session_key(sysid, getattr(args, "signing", False), args.port_offset,
+                                    getattr(args, "keys_dir", None))
+    except keystore.KeyStoreError as exc:
+        raise CliError(str(exc), exc.code) from None
+
+
+def _signing_keys_dir(args, n: int) -> str:
+    """``--signing`` on fly / swarm launch: the key store, with keys for vehicles 0..n-1."""
+    try:
+        return keystore.KeyStore(args.keys_dir).ensure(range(1, n + 1))
+    except keystore.KeyStoreError as exc:
+        raise CliError(str(exc), exc.code) from None
+
+
 def _connect(args) -> VehicleSession:
     ports = PortPlan(offset=args.port_offset)
-    s = VehicleSession(args.vehicle, ports)
+    s = VehicleSession(args.vehicle, ports, signing_key=_signing_key(args, args.vehicle + 1))
     if not s.connect(timeout=args.timeout):
+        sig = s.conn.link.signing
         s.close()
+        hint = ""
+        if sig is not None and sig.stats.rejected:
+            hint = (f"; signing with the key store's key, {sig.stats.rejected} frames from it refused "
+                    f"({sig.stats.breakdown()}): --no-signing if the vehicle does not sign")
         raise CliError(f"vehicle {args.vehicle} (system id {args.vehicle + 1}) does not answer on "
-                       f"udp 127.0.0.1:{ports.gcs_local(args.vehicle)}; is the swarm running?", 3)
+                       f"udp 127.0.0.1:{ports.gcs_local(args.vehicle)}; is the swarm running?{hint}", 3)
     s.drain()
     return s
 
@@ -126,6 +149,8 @@ def cmd_fly(args) -> int:
     n = getattr(args, "vehicles", 1)
     spec = _spec_from(args, n)
     spec.serial_daq = getattr(args, "serial", False)
+    if getattr(args, "signing", None):
+        spec.signing_keys_dir = _signing_keys_dir(args, n)
     try:
         if n > 1 or getattr(args, "formation", None):
             out = _fly_formation(args, plan, spec)
@@ -223,6 +248,8 @@ def cmd_swarm_launch(args) -> int:
             spec.formation_path = args.formation or _save_formation(f)
             spec.roles = [m.role for m in f.members]
     spec.bus_swarm = "default"   # every vehicle publishes its state on the zenoh bus
+    if args.signing:
+        spec.signing_keys_dir = _signing_keys_dir(args, args.vehicles)
     swarm = Swarm(spec)
     stop = []
     signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
@@ -233,6 +260,9 @@ def cmd_swarm_launch(args) -> int:
           f"(seed {args.seed}); Ctrl-C or 'gcs swarm stop' ends it")
     print(f"zenoh swarm bus: swarm {spec.bus_swarm!r}, connect to {p.bus_endpoint} "
           f"(python -m protocol.bus watch --connect {p.bus_endpoint} --swarm {spec.bus_swarm})")
+    if spec.signing_keys_dir:
+        print(f"MAVLink signing: vehicles accept only frames signed with their keys in "
+              f"{spec.signing_keys_dir} (gcs commands use them; MAVSDK cannot sign)")
     print(f"{'vehicle':>7} {'sysid':>5}  {'MAVSDK/API (udpin)':<20} {'QGC/GCS':<24} {'DAQ':<8}")
     for i in range(args.vehicles):
         print(f"{i:>7} {i + 1:>5}  udpin://0.0.0.0:{p.api_remote(i):<6}   "
@@ -287,7 +317,9 @@ def cmd_status(args) -> int:
             form = F.load(st["formation"])
         except F.FormationError:
             form = None
-    return status(n, PortPlan(offset=args.port_offset), form, getattr(args, "watch", False), args.timeout)
+    keys = {i + 1: _signing_key(args, i + 1) for i in range(n)}
+    return status(n, PortPlan(offset=args.port_offset), form, getattr(args, "watch", False), args.timeout,
+                  keys)
 
 
 def cmd_formation_start(args) -> int:
@@ -306,7 +338,8 @@ def cmd_formation_start(args) -> int:
         raise CliError(str(exc)) from None
     try:
         swarm = _recorded_swarm(args.port_offset).get("bus_swarm")
-        return formation_start(f, PortPlan(offset=args.port_offset), args.altitude, args.rate, swarm)
+        keys = {m.id: _signing_key(args, m.id) for m in f.members}
+        return formation_start(f, PortPlan(offset=args.port_offset), args.altitude, args.rate, swarm, keys)
     except RuntimeError as exc:
         raise CliError(str(exc), 3) from None
 
@@ -403,6 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the vehicle")
         if vehicle:
             p.add_argument("--vehicle", type=int, default=0, help="vehicle index (default 0)")
+            keystore.add_signing_args(p)
         return p
 
     def sim(p):
@@ -423,6 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--vehicles", type=int, default=1, help="fly a formation of N (the leader flies the mission)")
             p.add_argument("--formation", help="formation TOML (default: the 5.8.4 triangle strip)")
             p.add_argument("--spacing", type=float, default=2.0, help="default formation spacing d*, m (default 2)")
+            keystore.add_signing_args(p, launch=True)
         p.add_argument("--log-dir", help="where the flight logs go (default: a new temp dir)")
         p.set_defaults(func=cmd_fly)
         if name == "demo":
@@ -445,11 +480,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", help="write flight logs here")
     p.add_argument("--type", choices=("quad", "fixedwing"), default="quad")
     p.add_argument("--formation", help="formation TOML: vehicles spawn in its shape")
+    keystore.add_signing_args(p, launch=True)
     p.set_defaults(func=cmd_swarm_launch)
     common(sw.add_parser("stop", help="stop the recorded swarm"), vehicle=False).set_defaults(func=cmd_swarm_stop)
     p = common(sw.add_parser("status", help="one row per vehicle: role, mode, state, position, "
                                          "tracking and formation error, link"), vehicle=False)
     p.add_argument("--watch", action="store_true", help="refresh every second (Ctrl-C ends)")
+    keystore.add_signing_args(p)
     p.set_defaults(func=cmd_status)
 
     fo = sub.add_parser("formation", help="leader-follower formation supervisor (real time)")
@@ -459,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", nargs="?", help="formation TOML (default: the swarm's own)")
     p.add_argument("--altitude", type=float, default=1.0, help="takeoff altitude, m")
     p.add_argument("--rate", type=float, default=25.0, help="supervisor rate, Hz")
+    keystore.add_signing_args(p)
     p.set_defaults(func=cmd_formation_start)
     common(fo.add_parser("stop", help="stop the running supervisor (followers hold)"),
            vehicle=False).set_defaults(func=cmd_formation_stop)
@@ -495,6 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("value", nargs="?")
     p.set_defaults(func=cmd_param)
     common(sub.add_parser("status", help="vehicle status")).set_defaults(func=cmd_status, vehicle_given=True)
+    keystore.add_parser(sub)
 
     lg = sub.add_parser("log", help="telemetry and flight logs: replay, rerun, plot, summary (docs/logs.md)")
     lg = lg.add_subparsers(dest="log_cmd", required=True)

@@ -69,6 +69,7 @@ class SwarmSpec:
     bus_swarm: Optional[str] = None        # publish states on the zenoh bus under this swarm name
     bus_hz: float = 50.0                   # state publication rate on the bus, Hz of sensor time
     roles: Optional[list[str]] = None      # formation role of each vehicle (published with the state)
+    signing_keys_dir: Optional[str] = None  # MAVLink signing: onboard --signing-keys DIR (gcs/keys.py)
 
 
 class Swarm:
@@ -125,6 +126,8 @@ class Swarm:
             cmd += ["--bus", self.ports.bus_endpoint, "--bus-swarm", s.bus_swarm, "--bus-hz", repr(s.bus_hz)]
         if s.roles:
             cmd += ["--role", s.roles[i]]
+        if s.signing_keys_dir:
+            cmd += ["--signing-keys", s.signing_keys_dir]   # the directory, never the secret
         return cmd
 
     def _spawn(self, cmd: list[str], name: str) -> subprocess.Popen:
@@ -215,6 +218,7 @@ class Swarm:
               "port_offset": self.spec.port_offset, "lockstep": self.spec.lockstep,
               "formation": os.path.abspath(self.spec.formation_path) if self.spec.formation_path else None,
               "bus_swarm": self.spec.bus_swarm,
+              "signing": bool(self.spec.signing_keys_dir),
               "started": time.time()}
         with open(state_path(self.spec.port_offset), "w") as f:
             json.dump(st, f)

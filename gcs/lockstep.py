@@ -114,17 +114,26 @@ def wait_tick(clock: ClockClient, swarm: Swarm, timeout: float) -> Tick:
                 raise LockstepError(f"no lockstep tick from the sitl within {timeout:g} s; exited: none") from None
 
 
+def session_key(spec: SwarmSpec, i: int) -> Optional[bytes]:
+    """Vehicle i's signing key when the swarm signs (``spec.signing_keys_dir``)."""
+    if not spec.signing_keys_dir:
+        return None
+    from protocol.signing import key_path, load_key_file
+    return load_key_file(key_path(spec.signing_keys_dir, i + 1))
+
+
 def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0,
         tlog_path: Optional[str] = None) -> LockstepResult:
     """``tlog_path``: record every vehicle's traffic with the ground station there
     (default: ``<log_dir>/session.tlog`` when the spec has a log directory)."""
     spec.lockstep = True
     spec.wait_clock = True
+    keys = [session_key(spec, i) for i in range(spec.vehicles)]   # before anything starts
     swarm = Swarm(spec)
     t0 = time.monotonic()
     swarm.start()
     clock = ClockClient(swarm.ports)
-    sessions = [VehicleSession(i, swarm.ports) for i in range(spec.vehicles)]
+    sessions = [VehicleSession(i, swarm.ports, signing_key=k) for i, k in enumerate(keys)]
     if tlog_path is None and spec.log_dir:
         tlog_path = os.path.join(spec.log_dir, "session.tlog")
     simclock = SimClock()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -23,6 +24,7 @@ from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 from protocol.links import UdpLink
 from protocol.modes import FlightMode
 from protocol.ports import PortPlan
+from protocol.signing import LinkSigning, Signer
 
 M = mavlink
 _tokens = itertools.count(1)
@@ -105,12 +107,21 @@ class VehicleView:
 
 
 class VehicleSession:
-    def __init__(self, index: int, ports: PortPlan = PortPlan(), source_system: int = 255):
+    """``signing_key``: MAVLink 2 signing (docs/security.md): everything we send is signed
+    with it, and only frames correctly signed with it are accepted from the vehicle."""
+
+    def __init__(self, index: int, ports: PortPlan = PortPlan(), source_system: int = 255,
+                 signing_key: Optional[bytes] = None):
         self.index = index
         self.sysid = ports.sysid(index)
         # telemetry decoded on the fast path: the lockstep barrier waits for this process
         link = UdpLink(default_peer=(ports.host, ports.gcs_local(index)), learn_peers=False,
                        only_default_peer=True, fast=TELEMETRY_FAST_CODEC)
+        if signing_key is not None:
+            # link id: this process's (the pid's low byte), so two ground-station processes
+            # with the same system id are separate signing streams at the vehicle
+            link.signing = LinkSigning(Signer(signing_key, own_sysid=source_system),
+                                       link_id=os.getpid() & 0xFF)
         self.conn = Connection(link, self.sysid, source_system=source_system)
         self.view = VehicleView(self.sysid)
 

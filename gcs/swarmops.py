@@ -42,9 +42,12 @@ def formation_state_path(offset: int = 0) -> str:
     return os.path.join(base, f"qball-formation-{os.getuid()}-{offset}.json")
 
 
-def open_sessions(n: int, ports: PortPlan, timeout: float, skip=()) -> list[VehicleSession]:
-    """``skip``: system ids not to wait for (their process is known to be gone)."""
-    sessions = [VehicleSession(i, ports) for i in range(n)]
+def open_sessions(n: int, ports: PortPlan, timeout: float,
+                  keys: Optional[dict[int, Optional[bytes]]] = None, skip=()) -> list[VehicleSession]:
+    """``keys``: signing key by system id (gcs/keys.py; missing or None: unsigned);
+    ``skip``: system ids not to wait for (their process is known to be gone)."""
+    keys = keys or {}
+    sessions = [VehicleSession(i, ports, signing_key=keys.get(ports.sysid(i))) for i in range(n)]
     deadline = time.monotonic() + timeout
     for s in sessions:
         if s.sysid not in skip:
@@ -101,10 +104,11 @@ HEADER = (f"{'sysid':>5} {'role':<9} {'mode':<9} {'state':<9} {'landed':<10} {'p
           f"{'track':>6} {'form.':>6}  link")
 
 
-def status(n: int, ports: PortPlan, formation: Optional[Formation], watch: bool, timeout: float) -> int:
+def status(n: int, ports: PortPlan, formation: Optional[Formation], watch: bool, timeout: float,
+           keys: Optional[dict[int, Optional[bytes]]] = None) -> int:
     dead = dead_vehicles(ports.offset)
     # a vehicle whose process is gone is not waited for (it is reported at once)
-    sessions = open_sessions(n, ports, timeout, skip=dead)
+    sessions = open_sessions(n, ports, timeout, keys, skip=dead)
     try:
         while True:
             deadline = time.monotonic() + 0.5
@@ -141,10 +145,11 @@ class LiveSupervisor:
     rate_hz: float = 25.0
     stale_s: float = 0.5
     bus_swarm: Optional[str] = None     # read states from the zenoh bus (else from telemetry)
+    keys: Optional[dict] = None         # signing key by system id (gcs/keys.py)
 
     def run(self, stop: list, log=print) -> dict:
         f = self.formation
-        sessions = open_sessions(len(f.members), self.ports, 5.0)
+        sessions = open_sessions(len(f.members), self.ports, 5.0, self.keys)
         by_id = {s.sysid: s for s in sessions}
         missing = [s.sysid for s in sessions if not s.view.heartbeat]
         if missing:
@@ -224,7 +229,7 @@ class LiveSupervisor:
 
 
 def formation_start(formation: Formation, ports: PortPlan, altitude_m: float, rate_hz: float,
-                    bus_swarm: Optional[str] = None) -> int:
+                    bus_swarm: Optional[str] = None, keys: Optional[dict] = None) -> int:
     path = formation_state_path(ports.offset)
     with open(path, "w") as fh:
         json.dump({"pid": os.getpid(), "formation": formation.name}, fh)
@@ -232,7 +237,7 @@ def formation_start(formation: Formation, ports: PortPlan, altitude_m: float, ra
     signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
     signal.signal(signal.SIGINT, lambda *a: stop.append(1))
     try:
-        stats = LiveSupervisor(formation, ports, altitude_m, rate_hz, bus_swarm=bus_swarm).run(stop)
+        stats = LiveSupervisor(formation, ports, altitude_m, rate_hz, bus_swarm=bus_swarm, keys=keys).run(stop)
     finally:
         try:
             os.unlink(path)

@@ -152,6 +152,9 @@ def handle_command(ctx: CommandContext, command: int, p: list[float],
         if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if not _finite(p[0], p[1]) or not 0 <= p[0] < 1 << 24:
                 return CommandOutcome(DENIED, "set message interval: non-finite or bad message id")
+            if int(p[0]) == M.MAVLINK_MSG_ID_HEARTBEAT:
+                # the liveness signal every ground station watches: nobody may slow or stop it
+                return CommandOutcome(DENIED, "set message interval: the HEARTBEAT interval is fixed at 1 s")
             if not ctx.set_interval(int(p[0]), p[1]):
                 return CommandOutcome(DENIED, f"set message interval: message {int(p[0])} is not streamed")
             return CommandOutcome(ACCEPTED, "interval set")

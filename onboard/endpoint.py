@@ -15,6 +15,11 @@ scheduled in *sensor* time, and dispatches what arrives:
 
 Every rejection is counted in ``rejected`` and logged with the reason; malformed or
 foreign-targeted messages change nothing.
+
+With MAVLink signing (``signer``, set by onboard.main from ``--signing-key``), the links
+drop every frame that is not correctly signed before it gets here; ``report_signing``
+turns their count into a rate-limited log line and STATUSTEXT, and SYS_STATUS carries
+the total in ``errors_count1`` (docs/security.md).
 """
 
 from __future__ import annotations
@@ -97,6 +102,9 @@ class GroundEndpoint:
         self.daq_ok = False
         self._last_mission_current: Optional[tuple] = None
         self._reject_log: dict[str, tuple[float, int]] = {}
+        self.signer = None           # protocol.signing.Signer when the links sign
+        self._sig_reported = 0
+        self._sig_warned_at = -math.inf
         self.ctx = CommandContext(
             commander=self.commander, est=lambda: self.pipeline.est,
             home_alt_amsl=lambda: self.home.alt_m, takeoff_alt_rel=self.takeoff_alt_rel,
@@ -154,7 +162,7 @@ class GroundEndpoint:
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             errors = sum(l.stats.bad_frames for l in self.links)
             mv, ca, pct = tm.battery_fields(getattr(self.pipeline, "battery", None))
-            msg = tm.sys_status(rec, self.daq_ok, errors, mv, pct)
+            msg = tm.sys_status(rec, self.daq_ok, errors, mv, pct, signing_rejected=self.signing_rejected)
             msg.current_battery = ca
             return msg
         if msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
@@ -212,7 +220,30 @@ class GroundEndpoint:
         """Called by the main loop on the wall clock when no DAQ frames arrive."""
         self.broadcast(tm.heartbeat(self.commander, False, self.mav_type))
         self.broadcast(tm.sys_status(self.pipeline.record, False,
-                                     sum(l.stats.bad_frames for l in self.links)))
+                                     sum(l.stats.bad_frames for l in self.links),
+                                     signing_rejected=self.signing_rejected))
+
+    # -- signing ----------------------------------------------------------------------------
+    @property
+    def signing_rejected(self) -> int:
+        """Frames the links refused for their signature (0 without signing)."""
+        return self.signer.stats.rejected if self.signer is not None else 0
+
+    def report_signing(self, now: Optional[float] = None) -> None:
+        """At most once a second (wall clock), if frames were refused by signing since the
+        last report: a log line with the reasons and a STATUSTEXT warning."""
+        total = self.signing_rejected
+        if total == self._sig_reported:
+            return
+        now = time.monotonic() if now is None else now
+        if now - self._sig_warned_at < 1.0:
+            return
+        st = self.signer.stats
+        new = total - self._sig_reported
+        log.warning("vehicle %d: MAVLink signing rejected %d frame(s) (total %d: %s); last: %s",
+                    self.sysid, new, total, st.breakdown(), st.last_rejection)
+        self.statustext(M.MAV_SEVERITY_WARNING, f"signing: {new} frames rejected ({total} total)")
+        self._sig_reported, self._sig_warned_at = total, now
 
     # -- incoming -------------------------------------------------------------------------
     def _for_us(self, msg) -> bool:

@@ -28,6 +28,7 @@ from onboard.mission_items import nav_items
 from onboard.estimation.estimator import ATTITUDE_FILTERS, EstimatorParams, StateEstimator
 from onboard.failsafe import Failsafe
 from onboard.fixedwing import FIXEDWING_ACCEPTANCE_M, FixedWingPipeline
+from onboard.frame_guard import FrameGuard
 from onboard.navigator import NavParams, Navigator
 from onboard.parameters import VehicleParameters
 from onboard.recorder import FlightRecorder, InputRecorder, controller_terms, inputs_path
@@ -35,6 +36,7 @@ from onboard.telemetry import Home
 from onboard.vehicle import VehiclePipeline
 from protocol.daq import DAQ_FAST_CODEC, SensorFrameAssembler, decode_sensor_datagram, encode_actuator
 from protocol.links import LinkURLError, open_link
+from protocol.signing import LinkSigning, Signer, fingerprint, key_path, load_key_file
 from protocol.mission import MISSION, MissionServer
 from protocol.params import ParamServer
 from protocol.ports import PortPlan
@@ -60,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--attitude-filter", choices=ATTITUDE_FILTERS, default="kalman")
     ap.add_argument("--port-offset", type=int, default=0)
     ap.add_argument("--no-gcs-links", action="store_true", help="no ground-station links (DAQ only)")
+    ap.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (64 hex digits, mode 0600): "
+                    "sign everything sent to ground stations, accept only frames signed with it")
+    ap.add_argument("--signing-keys", metavar="DIR", help="key store directory: use DIR/sysid-<N>.key "
+                    "(docs/security.md)")
     ap.add_argument("--log", help="write the high-rate flight log (.qlog) here")
     ap.add_argument("--bus", metavar="ENDPOINT", help="publish the state on the zenoh swarm bus via this peer "
                     "(e.g. tcp/127.0.0.1:7447)")
@@ -97,6 +103,7 @@ class OnboardProcess:
         self.daq = open_link(args.daq or ports.daq_url_onboard(i), source_system=self.sysid,
                              source_component=1, fast=DAQ_FAST_CODEC)
         self.assembler = SensorFrameAssembler()
+        self.frame_guard = FrameGuard()   # absurd values, time jumps (onboard/frame_guard.py)
         links = [] if args.no_gcs_links else [
             open_link(ports.api_url(i), self.sysid, 1, fast=TELEMETRY_FAST_CODEC),
             open_link(ports.gcs_url(i), self.sysid, 1, fast=TELEMETRY_FAST_CODEC)]
@@ -104,6 +111,13 @@ class OnboardProcess:
                                        takeoff_alt_rel=lambda: self.vparams.get("MIS_TAKEOFF_ALT"),
                                        mav_type=(mavlink.MAV_TYPE_FIXED_WING if args.type == "fixedwing"
                                                  else mavlink.MAV_TYPE_QUADROTOR))
+        self.signer = _signer(args, self.sysid)
+        if self.signer is not None:
+            # one Signer for both ports: a frame captured on one and replayed on the other
+            # is still a replay; the link id (the spec's channel) tells them apart
+            for k, link in enumerate(links):
+                link.signing = LinkSigning(self.signer, link_id=k)
+            self.endpoint.signer = self.signer
         self.vparams.attach(self)
         send = lambda msg, peer: (self.endpoint.reply(peer, msg) if isinstance(peer, Peer)
                                   else self.endpoint.broadcast(msg))
@@ -226,6 +240,8 @@ class OnboardProcess:
                     link = key.data
                     for msg, addr in link.recv():
                         self.endpoint.handle(link, msg, addr)
+            if self.signer is not None:
+                self.endpoint.report_signing()
             if ms is not None:
                 ms.poll()
             if ps is not None:
@@ -251,11 +267,25 @@ class OnboardProcess:
                 if now - last_hb > 1.0:
                     self.endpoint.heartbeat_without_daq()
                     last_hb = now
+        self._log_link_stats()
         if self.recorder is not None:
             self.recorder.close()
         if self.bus is not None:
             self.bus.close()
         return 0
+
+    def _log_link_stats(self) -> None:
+        """One line at exit: what the links received and refused (the fuzzer reads it)."""
+        gl = self.endpoint.links
+        es = self.endpoint.stats
+        log.info("link stats: ground frames in %d, malformed %d, unknown ids %d, foreign %d; "
+                 "endpoint commands %d, rejected %d, ignored %d; signing rejected %d; "
+                 "DAQ frames in %d, DAQ malformed %d, sensor frames rejected %d",
+                 sum(l.stats.frames_in for l in gl), sum(l.stats.bad_frames for l in gl),
+                 sum(l.stats.unknown_messages for l in gl), sum(l.stats.foreign_datagrams for l in gl),
+                 es.commands, es.rejected, es.ignored, self.endpoint.signing_rejected,
+                 self.daq.stats.frames_in, self.daq.stats.bad_frames,
+                 self.assembler.rejected + self.frame_guard.rejected)
 
     def _frames(self):
         """Sensor frames from the DAQ link: whole-frame datagrams take the fast path,
@@ -277,6 +307,8 @@ class OnboardProcess:
     def _on_daq(self) -> bool:
         got = False
         for frame in self._frames():
+            if not self.frame_guard.accept(frame):
+                continue
             before = self.pipeline.last
             out = self.pipeline.on_frame(frame)
             if out is None:
@@ -294,6 +326,17 @@ class OnboardProcess:
             if self.bus_pub is not None:
                 self._publish_state(rec)
         return got
+
+
+def _signer(args: argparse.Namespace, sysid: int) -> Optional[Signer]:
+    """The vehicle's Signer from --signing-key FILE / --signing-keys DIR, or None."""
+    one, store = getattr(args, "signing_key", None), getattr(args, "signing_keys", None)
+    if one and store:
+        raise ValueError("give --signing-key or --signing-keys, not both")
+    path = one or (key_path(store, sysid) if store else None)
+    if path is None:
+        return None
+    return Signer(load_key_file(path), own_sysid=sysid)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -319,6 +362,9 @@ def main(argv: list[str] | None = None) -> int:
     except (LinkURLError, ValueError) as exc:
         log.error("%s", exc)
         return 2
+    if proc.signer is not None:
+        log.info("MAVLink signing on the ground-station links (key %s): unsigned or wrongly signed "
+                 "frames are rejected", fingerprint(proc.signer.key))
     signal.signal(signal.SIGTERM, proc.stop)
     signal.signal(signal.SIGINT, proc.stop)
     log.info("controller %s, attitude filter %s, DAQ %s", args.controller, args.attitude_filter,

@@ -109,6 +109,11 @@ def gain_params(g: Any, prefix: str) -> dict[str, tuple[str, float]]:
     return out
 
 
+def gain_limit(default: float) -> float:
+    """A gain parameter may be set within +-max(1000, 10^4 |default|)."""
+    return max(1.0e3, 1.0e4 * abs(default))
+
+
 class VehicleParameters:
     def __init__(self, controller: str = "baseline", attitude_filter: str = "kalman"):
         registry.names()  # load the controller modules
@@ -140,7 +145,10 @@ class VehicleParameters:
                 if pname in s:
                     log.warning("parameter %s of controller %s collides; not exposed", pname, cname)
                     continue
-                s.add(pname, REAL32, default, description=f"{cname} gain {path}")
+                # bounded (PARAM_SET of a gain to 1e30 was accepted: found by the fuzzer), far
+                # beyond any tuning but small enough to keep the controllers' arithmetic finite
+                lim = gain_limit(default)
+                s.add(pname, REAL32, default, -lim, lim, description=f"{cname} gain {path}")
                 self._gain_params[pname] = (cname, path)
 
     def _fs_obj(self, obj: str):

@@ -70,7 +70,9 @@ def heartbeat(cmd: Commander, daq_ok: bool,
 
 
 def sys_status(rec: FrameRecord | None, daq_ok: bool, errors_comm: int, battery_mv: int = 12000,
-               battery_pct: int = -1) -> mavlink.MAVLink_sys_status_message:
+               battery_pct: int = -1, signing_rejected: int = 0) -> mavlink.MAVLink_sys_status_message:
+    """``errors_comm``: malformed frames on the ground-station links; ``signing_rejected``
+    goes out as ``errors_count1``: frames refused by MAVLink signing (docs/security.md)."""
     healthy = SENSORS
     if rec is None or not daq_ok:
         healthy = 0
@@ -81,7 +83,8 @@ def sys_status(rec: FrameRecord | None, daq_ok: bool, errors_comm: int, battery_
         if not f.mocap_valid:
             healthy &= ~(S.MAV_SYS_STATUS_SENSOR_VISION_POSITION | S.MAV_SYS_STATUS_PREARM_CHECK)
     return mavlink.MAVLink_sys_status_message(SENSORS, SENSORS, healthy, 0, battery_mv, -1,
-                                              battery_pct, 0, min(errors_comm, 65535), 0, 0, 0, 0)
+                                              battery_pct, 0, min(errors_comm, 65535),
+                                              min(signing_rejected, 65535), 0, 0, 0)
 
 
 def attitude(rec: FrameRecord) -> mavlink.MAVLink_attitude_message:

@@ -14,6 +14,13 @@ several with ``selectors``. Received bytes are parsed per peer (datagrams from t
 peers never share a parser); malformed bytes, bad CRCs and unknown message ids are
 counted in ``stats`` and dropped, never raised. An optional ``tap`` callback sees
 every frame in both directions (the telemetry recorder hooks in there).
+
+With ``signing`` (a ``protocol.signing.LinkSigning``) every frame sent is signed and
+only correctly signed, fresh frames are returned by ``recv``/``parse``; the others are
+counted in ``signing.stats`` (docs/security.md). A UDP link then learns a peer only
+from a datagram that carried at least one accepted frame (without signing: at least
+one well-formed frame), so junk from many source ports cannot push the real ground
+station out of the peer list.
 """
 
 from __future__ import annotations
@@ -25,11 +32,14 @@ import socket
 import termios
 import tty
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Callable, Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from protocol.fastcodec import FastCodec, split_fast
+
+if TYPE_CHECKING:  # pragma: no cover
+    from protocol.signing import LinkSigning
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +79,11 @@ class Link:
     tap: Optional[Callable[[str, bytes, Peer], None]] = None
     fast: Optional[FastCodec] = None
     stats: LinkStats = field(default_factory=LinkStats)
+    signing: Optional["LinkSigning"] = None   # protocol.signing: sign out, verify in
+
+    #: datagram transport (UDP): every datagram holds whole frames, parsed on its own;
+    #: a byte stream (serial) may split a frame anywhere
+    datagrams = False
 
     def __post_init__(self) -> None:
         self.codec = new_codec(self.source_system, self.source_component)
@@ -78,9 +93,12 @@ class Link:
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
         """Encode with this link's ids and sequence (advancing it)."""
         if self.fast is not None:
-            return self.fast.pack(self.codec, msg)
-        buf = msg.pack(self.codec)
-        self.codec.seq = (self.codec.seq + 1) % 256
+            buf = self.fast.pack(self.codec, msg)
+        else:
+            buf = msg.pack(self.codec)
+            self.codec.seq = (self.codec.seq + 1) % 256
+        if self.signing is not None:
+            buf = self.signing.sign(buf)
         return buf
 
     def send(self, msg: mavlink.MAVLink_message, peer: Optional[Peer] = None) -> None:
@@ -98,11 +116,22 @@ class Link:
                 self._parsers.clear()
             parser = self._parsers[peer] = new_codec(self.source_system, self.source_component)
         fast: list = []
-        if self.fast is not None and len(parser.buf) == parser.buf_index:
+        # (signed frames never take the fast path, and a signing link wants pymavlink's
+        # messages: they keep the raw frame the signature is checked on)
+        if self.signing is None and self.fast is not None and len(parser.buf) == parser.buf_index:
             fast, data = split_fast(self.fast, data)
             if not data:
                 self.stats.frames_in += len(fast)
                 return fast
+        out = self._parse_generic(parser, data, fast, peer)
+        if self.datagrams and len(parser.buf) != parser.buf_index:
+            # a frame never continues in the next datagram: drop the cut one now, or it would
+            # swallow the start of the next (valid) datagram from this peer
+            self.stats.bad_frames += 1
+            self._parsers[peer] = new_codec(self.source_system, self.source_component)
+        return self._verified(out, peer) if self.signing is not None else out
+
+    def _parse_generic(self, parser, data: bytes, fast: list, peer: Peer) -> list:
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception as exc:  # pymavlink raises on some malformed input
@@ -114,26 +143,36 @@ class Link:
             return fast
         good = fast
         for m in msgs:
-            mid = m.get_msgId()
-            if mid < 0:  # MAVLink_bad_data: bad CRC, bad length, junk
-                self.stats.bad_frames += 1
-            elif isinstance(m, mavlink.MAVLink_unknown):
+            if isinstance(m, mavlink.MAVLink_unknown):   # (its get_msgId() is -2)
                 self.stats.unknown_messages += 1
+            elif m.get_msgId() < 0:  # MAVLink_bad_data: bad CRC, bad length, junk
+                self.stats.bad_frames += 1
             else:
                 good.append(m)
         self.stats.frames_in += len(good)
         return good
 
+    def _verified(self, msgs: list, peer: Peer) -> list:
+        """Signed links: keep the correctly signed, fresh frames (the others are counted)."""
+        check = self.signing.check
+        return [m for m in msgs if check(m, peer)]
+
     def recv_raw(self) -> list[tuple[bytes, Peer]]:  # pragma: no cover
-        """Drain the transport: [(bytes, peer), ...], peers learned, tap fed; no parsing."""
+        """Drain the transport: [(bytes, peer), ...], tap fed; no parsing (``recv`` learns peers)."""
         raise NotImplementedError
 
     def recv(self) -> list[tuple[object, Peer]]:
         """Drain the transport; return [(message, peer), ...] of well-formed messages."""
         out = []
         for data, peer in self.recv_raw():
-            out.extend((m, peer) for m in self._parse(data, peer))
+            msgs = self._parse(data, peer)
+            if msgs:
+                self._learn(peer)
+                out.extend((m, peer) for m in msgs)
         return out
+
+    def _learn(self, peer: Peer) -> None:
+        """A peer that sent something acceptable (UDP links remember it)."""
 
     def parse(self, data: bytes, peer: Peer) -> list:
         """Parse bytes received from ``peer`` (for callers that use ``recv_raw``)."""
@@ -151,6 +190,8 @@ class Link:
 
 class UdpLink(Link):
     """UDP transport, bound or not, with a default peer and learned peers."""
+
+    datagrams = True
 
     def __init__(self, bind: Optional[tuple[str, int]] = None,
                  default_peer: Optional[tuple[str, int]] = None,
@@ -210,18 +251,20 @@ class UdpLink(Link):
             if self.only_default_peer and peer != self.default_peer:
                 self.stats.foreign_datagrams += 1
                 continue
-            if self.learn_peers and peer not in self.peers:
-                self.peers.append(peer)
-                if len(self.peers) > MAX_PEERS:
-                    # keep the default peer, drop the oldest learned one
-                    for old in self.peers:
-                        if old != self.default_peer:
-                            self.peers.remove(old)
-                            break
             if self.tap is not None:
                 self.tap("in", data, peer)
             out.append((data, peer))
         return out
+
+    def _learn(self, peer: Peer) -> None:
+        if self.learn_peers and peer not in self.peers:
+            self.peers.append(peer)
+            if len(self.peers) > MAX_PEERS:
+                # keep the default peer, drop the oldest learned one
+                for old in self.peers:
+                    if old != self.default_peer:
+                        self.peers.remove(old)
+                        break
 
     def close(self) -> None:
         self.sock.close()

@@ -57,6 +57,7 @@ log = logging.getLogger("sitl")
 
 DT_USEC = 5000
 RESEND_S = 0.2
+REBIND_S = 1.0      # the bound onboard process silent this long: another address may take over
 
 
 class LockstepTimeout(RuntimeError):
@@ -116,6 +117,11 @@ class SitlHost:
             self._sel.register(v.link.fileno(), selectors.EVENT_READ, ("daq", v))
         self.clock_clients: set = set()
         self._acks: set = set()
+        self._heard: dict[int, float] = {}     # vehicle index -> wall time its bound peer was last heard
+        self._warned: dict[tuple, float] = {}  # rate limit of the rejection log lines
+        # HIL_ACTUATOR_CONTROLS.controls[0..3]: motor PWM for the Qball (0..0.1, the spec's
+        # range is -1..1); the fixed wing's autopilot commands are physical values (m/s, m)
+        self.actuator_limit = 1.0 if isinstance(self.plant, QballPlant) else 1.0e5
         if self.clock is not None:
             self._sel.register(self.clock.fileno(), selectors.EVENT_READ, ("clock", None))
 
@@ -141,6 +147,10 @@ class SitlHost:
             else:
                 self._run_realtime()
         finally:
+            for v in self.vehicles:
+                st = v.link.stats
+                log.info("vehicle %d DAQ link stats: frames in %d, malformed %d, unknown ids %d, rejected %d",
+                         v.sysid, st.frames_in, st.bad_frames, st.unknown_messages, v.rejected)
             now = time.monotonic()
             self.stats.wall_s = now - t0
             self.stats.loop_wall_s = now - self._t_loop if self._t_loop is not None else 0.0
@@ -162,26 +172,46 @@ class SitlHost:
         for data, peer in link.recv_raw():
             fast = decode_actuator_datagram(data) if link.parser_idle(peer) else None
             if fast is not None and fast[0] == v.sysid and peer in link.peers:
+                self._heard[v.index] = time.monotonic()
                 self._answer(v, fast[1])
                 continue
             for msg in link.parse(data, peer):
                 if msg.get_srcSystem() != v.sysid:
                     v.rejected += 1  # not this DAQ's vehicle: never let it steer the plant
                     continue
+                now = time.monotonic()
                 if peer not in link.peers:
-                    # the vehicle's (latest) address; a restarted onboard process takes over
+                    # the vehicle's (latest) address: a restarted onboard process takes over,
+                    # but only once the bound one has been silent for REBIND_S -- a live
+                    # vehicle's DAQ link cannot be taken from it by somebody else
+                    if link.peers and now - self._heard.get(v.index, -math.inf) < REBIND_S:
+                        v.rejected += 1
+                        self._warn(v, "foreign", f"ignored {msg.get_type()} from {peer}: the DAQ link "
+                                                 f"is bound to {link.peers[0]}")
+                        continue
                     log.info("vehicle %d on the DAQ link from %s", v.sysid, peer)
                     link.peers[:] = [peer]
+                self._heard[v.index] = now
                 if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
                     a = decode_actuator(msg)
                     if a is None:
                         v.rejected += 1
-                        log.warning("vehicle %d: rejected HIL_ACTUATOR_CONTROLS with non-finite PWM",
-                                    v.sysid)
+                        self._warn(v, "nan", "rejected HIL_ACTUATOR_CONTROLS with non-finite PWM")
                         continue
                     self._answer(v, a)
 
+    def _warn(self, v: SimVehicle, what: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._warned.get((v.index, what), -math.inf) >= 1.0:
+            log.warning("vehicle %d: %s (%d DAQ frames rejected so far)", v.sysid, text, v.rejected)
+            self._warned[(v.index, what)] = now
+
     def _answer(self, v: SimVehicle, a) -> None:
+        if not all(-self.actuator_limit <= x <= self.actuator_limit for x in a.pwm):
+            v.rejected += 1
+            self._warn(v, "range", f"rejected HIL_ACTUATOR_CONTROLS with controls outside "
+                                   f"+-{self.actuator_limit:g}: {a.pwm}")
+            return
         if self.lockstep and a.time_usec != self.t_usec:
             return  # an answer to an earlier frame (a resend): already applied
         v.pwm, v.armed, v.answered_usec = a.pwm, a.armed, a.time_usec
