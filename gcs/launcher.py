@@ -103,7 +103,7 @@ class Swarm:
             cmd += ["--daq", url]
         if s.log_dir:
             self.truth_log = os.path.join(s.log_dir, "truth.qlog")
-            cmd += ["--truth-log", self.truth_log]
+            cmd += ["--truth-log", self.truth_log, "--stats", os.path.join(s.log_dir, "sitl_stats.json")]
         return cmd
 
     def onboard_cmd(self, i: int) -> list[str]:
@@ -173,6 +173,19 @@ class Swarm:
         out += [f"onboard {i + 1} (exit {p.returncode}{self._last_words(f'onboard{i + 1}')})"
                 for i, p in enumerate(self.onboard) if p.poll() is not None]
         return out
+
+    def cpu_seconds(self) -> Optional[dict[str, float]]:
+        """CPU time (user + system, s) used so far by the sitl and by all onboard processes
+        together, from /proc (Linux); None elsewhere or once they have been reaped."""
+        def cpu(p) -> float:
+            with open(f"/proc/{p.pid}/stat") as fh:
+                f = fh.read().rsplit(")", 1)[1].split()
+            return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        try:
+            return {"sitl": cpu(self.sitl) if self.sitl else 0.0,
+                    "onboard": sum(cpu(p) for p in self.onboard)}
+        except (OSError, ValueError, IndexError):
+            return None
 
     def _last_words(self, name: str) -> str:
         if not self.spec.log_dir:

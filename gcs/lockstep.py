@@ -39,6 +39,7 @@ class LockstepResult:
     startup_wall_s: float
     loop_wall_s: float
     tlog: Optional[str] = None
+    cpu_s: Optional[dict] = None     # CPU seconds: sitl, onboard (all), gcs (this process)
 
     @property
     def sim_s(self) -> float:
@@ -49,7 +50,8 @@ class LockstepResult:
         return {"sim_time_s": sim, "wall_time_s": self.wall_s,
                 "real_time_factor": sim / self.wall_s if self.wall_s > 0 else 0.0,
                 "startup_wall_s": self.startup_wall_s,
-                "loop_real_time_factor": sim / self.loop_wall_s if self.loop_wall_s > 0 else 0.0}
+                "loop_real_time_factor": sim / self.loop_wall_s if self.loop_wall_s > 0 else 0.0,
+                "cpu_s": self.cpu_s}
 
 
 #: how often a waiting ground station checks whether a process of the swarm has exited:
@@ -143,10 +145,14 @@ def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0,
             s.conn.link.tap = tlog.tap
     tick = None
     t_first = None
+    cpu_gcs0 = time.process_time()
+    cpu = None
     try:
         clock.attach()
         while not script.done:
-            tick = wait_tick(clock, swarm, tick_timeout_s)
+            # the first tick waits for every process to start (imports, gain tables)
+            tick = wait_tick(clock, swarm, tick_timeout_s if t_first is not None
+                             else max(tick_timeout_s, 30.0 + 3.0 * spec.vehicles))
             if t_first is None:
                 t_first = time.monotonic()
             simclock.t_sim = tick.t
@@ -158,6 +164,9 @@ def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0,
             clock.ack(tick)
     finally:
         t_end = time.monotonic()
+        cpu = swarm.cpu_seconds()
+        if cpu is not None:
+            cpu["gcs"] = time.process_time() - cpu_gcs0
         clock.detach()
         swarm.stop()
         clock.close()
@@ -166,4 +175,4 @@ def run(spec: SwarmSpec, script: Script, tick_timeout_s: float = 30.0,
         if tlog is not None:
             tlog.close()
     return LockstepResult(swarm, tick, t_end - t0, (t_first or t_end) - t0,
-                          t_end - t_first if t_first is not None else 0.0, tlog_path)
+                          t_end - t_first if t_first is not None else 0.0, tlog_path, cpu)

@@ -24,11 +24,11 @@ from typing import Optional
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.formation import Formation
+from gcs.formation import Formation, FormationError, edge_errors
 from gcs.session import VehicleSession
 from gcs.supervisor import FormationSupervisor
 from gcs.swarmfly import send_target
-from protocol import params
+from protocol import mission as mission_protocol, params
 from protocol.modes import FlightMode
 from protocol.ports import PortPlan
 
@@ -48,10 +48,19 @@ def open_sessions(n: int, ports: PortPlan, timeout: float,
     ``skip``: system ids not to wait for (their process is known to be gone)."""
     keys = keys or {}
     sessions = [VehicleSession(i, ports, signing_key=keys.get(ports.sysid(i))) for i in range(n)]
+    # all in parallel: a vehicle heartbeats at 1 Hz, so one after the other would cost ~N s
+    pending = [s for s in sessions if s.sysid not in skip]
     deadline = time.monotonic() + timeout
-    for s in sessions:
-        if s.sysid not in skip:
-            s.connect(timeout=max(0.2, deadline - time.monotonic()))
+    last_hb = 0.0
+    while pending and time.monotonic() < deadline:
+        if time.monotonic() - last_hb >= 0.5:
+            for s in pending:
+                s.conn.heartbeat()
+            last_hb = time.monotonic()
+        time.sleep(0.02)
+        for s in pending:
+            s.drain()
+        pending = [s for s in pending if not s.view.heartbeat]
     return sessions
 
 
@@ -137,7 +146,17 @@ def status(n: int, ports: PortPlan, formation: Optional[Formation], watch: bool,
 
 @dataclass
 class LiveSupervisor:
-    """The real-time formation supervisor (``gcs formation start``)."""
+    """The real-time formation supervisor (``gcs formation start``).
+
+    Ticks at ``rate_hz``; a state older than ``stale_s`` is not used (the follower that
+    needs it keeps its last target). A vehicle silent for ``lost_s`` is declared lost and
+    the formation re-formed without it (gcs/formation.py ``reform``): if it was the
+    leader, the first follower takes over -- the leader's mission (downloaded whenever
+    the leader reports a new one) is uploaded to it and resumed at the item the old
+    leader was flying, else it holds. Each loss is reported in ``stats["events"]`` with
+    its recovery time: from the last state of the lost vehicle until every edge of the
+    re-formed formation is within max(delta, 10 % of d*) again.
+    """
 
     formation: Formation
     ports: PortPlan
@@ -146,6 +165,7 @@ class LiveSupervisor:
     stale_s: float = 0.5
     bus_swarm: Optional[str] = None     # read states from the zenoh bus (else from telemetry)
     keys: Optional[dict] = None         # signing key by system id (gcs/keys.py)
+    lost_s: float = 1.5
 
     def run(self, stop: list, log=print) -> dict:
         f = self.formation
@@ -155,14 +175,17 @@ class LiveSupervisor:
         if missing:
             raise RuntimeError(f"vehicle(s) {missing} do not answer; is the swarm running?")
         sup = FormationSupervisor(f)
-        followers = [by_id[m.id] for m in f.members if m.role != "leader"]
-        stats = {"ticks": 0, "stale_ticks": 0, "late_ticks": 0, "source": "telemetry"}
+        stats = {"ticks": 0, "stale_ticks": 0, "late_ticks": 0, "source": "telemetry", "events": []}
         bus = cache = None
         if self.bus_swarm:
             from protocol.bus import SwarmBus
             bus = SwarmBus(self.bus_swarm, listen=[self.ports.bus_endpoint])
             cache = bus.state_cache(sysids=f.ids)
             stats["source"] = "zenoh bus"
+        last_seen: dict[int, float] = {}      # only a vehicle seen once can be declared lost
+        mission: list = []
+        mission_total = 0
+        recovering: Optional[dict] = None
         try:
             for s in sessions:
                 s.drain()
@@ -181,28 +204,43 @@ class LiveSupervisor:
                 if now - t_next > period:
                     stats["late_ticks"] += 1
                     t_next = now
-                for s in sessions:
+                live = [by_id[i] for i in sup.order]
+                for s in live:
                     s.drain()
                 if now - last_hb > 1.0:
-                    for s in sessions:
+                    for s in live:
                         s.conn.heartbeat()
                     last_hb = now
-                if cache is not None:
-                    fresh = {}
-                    for i in f.ids:
-                        c = cache.latest(i)
-                        if c is not None and now - c.recv_time < self.stale_s:
-                            fresh[i] = (c.state.p, c.state.v)
-                else:
-                    fresh = {s.sysid: (s.view.p, s.view.v) for s in sessions
-                             if s.view.t_wall is not None and now - s.view.t_wall < self.stale_s}
+                fresh = {}
+                for s in live:
+                    if cache is not None:
+                        c = cache.latest(s.sysid)
+                        t_state, state = (c.recv_time, (c.state.p, c.state.v)) if c is not None else (None, None)
+                    else:
+                        t_state, state = s.view.t_wall, (s.view.p, s.view.v)
+                    if t_state is not None:
+                        last_seen[s.sysid] = max(last_seen.get(s.sysid, t_state), t_state)
+                        if now - t_state < self.stale_s:
+                            fresh[s.sysid] = state
+                gone = {i for i in sup.order if i in last_seen and now - last_seen[i] > self.lost_s}
+                if gone:
+                    recovering = self._reform(sup, gone, by_id, mission, last_seen, now, log)
+                    stats["events"].append(recovering)
+                    if not recovering["reformed"]:
+                        break
+                    continue
+                leader = by_id[sup.leader]
+                if leader.view.mission_total != mission_total:
+                    mission_total = leader.view.mission_total
+                    mission = self._download(leader, log) if mission_total else []
                 targets = sup.update(fresh)
                 if sup.stale:
                     stats["stale_ticks"] += 1
+                followers = [by_id[i] for i in sup.order[1:]]
                 for s in followers:
                     if s.sysid in targets:
                         send_target(s, targets[s.sysid])
-                ready = all(x.view.landed_state == M.MAV_LANDED_STATE_IN_AIR for x in sessions) \
+                ready = all(x.view.landed_state == M.MAV_LANDED_STATE_IN_AIR for x in live) \
                     and all(s.sysid in targets and s.sysid not in sup.stale for s in followers)
                 if not engaged and ready:
                     # setpoints are flowing to every follower: Offboard will be accepted
@@ -211,21 +249,81 @@ class LiveSupervisor:
                     if all(r == M.MAV_RESULT_ACCEPTED for r in results):
                         engaged = True
                         log("followers in Offboard: formation engaged")
+                if recovering is not None and len(fresh) == len(sup.order):
+                    pos = {i: np.asarray(p) for i, (p, _) in fresh.items()}
+                    errs = edge_errors(sup.formation, pos)
+                    if all(abs(errs[(e.follower, e.neighbour)]) <= max(sup.delta, 0.1 * e.distance)
+                           for e in sup.formation.edges):
+                        recovering["recovered_s"] = now - recovering["t_lost"]
+                        log(f"formation recovered {recovering['recovered_s']:.1f} s after losing "
+                            f"{recovering['lost']}")
+                        recovering = None
                 stats["ticks"] += 1
                 t_next += period
                 time.sleep(max(0.0, t_next - time.monotonic()))
         finally:
-            for s in followers:   # hand the followers back to Hold where they are
+            for i in sup.order[1:]:   # hand the followers back to Hold where they are
                 try:
-                    s.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                        *FlightMode.AUTO_LOITER.value, retries=1)
+                    by_id[i].conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                               *FlightMode.AUTO_LOITER.value, retries=1)
                 except Exception:  # noqa: BLE001 - best effort on the way out
                     pass
             for s in sessions:
                 s.close()
             if bus is not None:
                 bus.close()
+        stats["formation"] = {"members": [(m.id, m.role) for m in sup.formation.members],
+                              "edges": [(e.follower, e.neighbour) for e in sup.formation.edges]}
         return stats
+
+    def _download(self, leader: VehicleSession, log) -> list:
+        try:
+            return mission_protocol.download(leader.conn, timeout=3.0)
+        except (mission_protocol.MissionError, TimeoutError) as exc:
+            log(f"could not download the leader's mission ({exc}); a new leader would hold")
+            return []
+
+    def _reform(self, sup: FormationSupervisor, gone: set, by_id: dict, mission: list,
+                last_seen: dict, now: float, log) -> dict:
+        """Take ``gone`` out; hand the mission over if the leader is among them. The event."""
+        old_leader = sup.leader
+        was_mission = by_id[old_leader].view.mode == FlightMode.AUTO_MISSION
+        resume_seq = by_id[old_leader].view.mission_current
+        t_lost = min(last_seen[i] for i in gone)
+        event = {"lost": sorted(gone), "t_lost": t_lost, "detected_after_s": now - t_lost}
+        try:
+            sup.reform(gone)
+        except FormationError as exc:
+            log(f"vehicle(s) {sorted(gone)} lost and the formation cannot be re-formed: {exc}; "
+                "supervision ends, the survivors hold")
+            return {**event, "reformed": False, "error": str(exc)}
+        event.update(reformed=True, leader=sup.leader, members=[m.id for m in sup.formation.members],
+                     recovered_s=None)
+        log(f"vehicle(s) {sorted(gone)} lost (silent {event['detected_after_s']:.1f} s): re-formed as "
+            + ", ".join(f"{m.id} {m.role}" for m in sup.formation.members))
+        if sup.leader != old_leader:
+            new = by_id[sup.leader]
+            action = "holds"
+            if was_mission and mission:
+                try:
+                    mission_protocol.upload(new.conn, mission, timeout=5.0)
+                    new.conn.send(M.MAVLink_mission_set_current_message(new.sysid, 1, resume_seq))
+                    r = new.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                              *FlightMode.AUTO_MISSION.value)
+                    if r == M.MAV_RESULT_ACCEPTED:
+                        action = f"continues the mission at item {resume_seq}"
+                except (mission_protocol.MissionError, TimeoutError) as exc:
+                    log(f"new leader {new.sysid}: mission hand-over failed ({exc})")
+            elif not was_mission:
+                action = f"holds (the old leader was in {by_id[old_leader].view.mode}, not flying a mission)"
+            elif not mission:
+                action = "holds (no copy of the leader's mission)"
+            if not action.startswith("continues"):
+                new.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                      *FlightMode.AUTO_LOITER.value)
+            event["new_leader_action"] = action
+            log(f"vehicle {new.sysid} is the new leader and {action}")
+        return event
 
 
 def formation_start(formation: Formation, ports: PortPlan, altitude_m: float, rate_hz: float,

@@ -167,6 +167,7 @@ def protocol_version() -> mavlink.MAVLink_protocol_version_message:
 def statustext(severity: int, text: str) -> mavlink.MAVLink_statustext_message:
     return mavlink.MAVLink_statustext_message(severity, text.encode()[:50])
 
+
 def battery_fields(monitor) -> tuple[int, int, int]:
     """(voltage mV, current cA, remaining %) for SYS_STATUS from an
     onboard.battery.BatteryMonitor; UINT16_MAX / -1 / -1 where unknown (MAVLink's values)."""

@@ -87,6 +87,8 @@ class SimVehicle:
 class HostStats:
     frames: int = 0
     late_frames: int = 0          # real time: frames emitted after their deadline
+    answers_due: int = 0          # real time: (vehicle, frame) pairs owed an actuator answer
+    answers_missed: int = 0       # ... whose answer had not arrived by the next frame's deadline
     max_lateness_s: float = 0.0
     resends: int = 0
     wall_s: float = 0.0
@@ -413,12 +415,23 @@ class SitlHost:
                 if rem <= 0:
                     break
                 self._poll(rem)
+            self._count_answers()
             self._watchdog()
             self._log_truth()
             if end_k is not None and self.k >= end_k:
                 break
             self._step()
             self.k += 1
+
+    def _count_answers(self) -> None:
+        """The 5 ms deadline of each vehicle that is running (has answered once): its answer
+        to this frame must be in before the plant steps; otherwise the last PWM holds."""
+        t = self.t_usec
+        for v in self.vehicles:
+            if v.answered_usec >= 0:
+                self.stats.answers_due += 1
+                if v.answered_usec != t:
+                    self.stats.answers_missed += 1
 
 
 TRUTH_COLUMNS = ([("t", "<f8"), ("vehicle", "<u2")]

@@ -10,6 +10,8 @@ Exit codes: 0 normal end, 2 bad arguments or configuration, 3 lockstep timeout.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
 import sys
 
@@ -53,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--tick-hz", type=float, default=50.0, help="clock tick rate, Hz (default 50)")
     ap.add_argument("--timeout", type=float, default=10.0, help="lockstep wait timeout, s")
     ap.add_argument("--truth-log", help="write ground truth and PWM per frame to this .qlog")
+    ap.add_argument("--stats", metavar="FILE", help="write the run's statistics (frames, late frames, "
+                    "missed answers, wall times) to this JSON file at exit")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 
@@ -127,7 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     log.info("stopped at t=%.3f s after %d frames in %.2f s wall (x%.1f real time after start-up)%s",
              host.t_usec * 1e-6, st.frames, st.wall_s,
              (host.t_usec * 1e-6) / st.loop_wall_s if st.loop_wall_s > 0 else 0.0,
-             f", {st.late_frames} late frames" if not args.lockstep else "")
+             f", {st.late_frames} late frames, {st.answers_missed} of {st.answers_due} answers missed"
+             if not args.lockstep else "")
+    if args.stats:
+        with open(args.stats, "w") as fh:
+            json.dump({**dataclasses.asdict(st), "sim_time_s": host.t_usec * 1e-6}, fh)
     return 0
 
 

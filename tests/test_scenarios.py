@@ -54,7 +54,7 @@ def test_gcs_run_json_has_the_documented_shape(tmp_path):
     scn = tmp_path / "short.toml"
     text = open("scenarios/ch6_fixedwing.toml").read().replace("duration_s = 60.0", "duration_s = 5.0")
     scn.write_text(text)
-    p = subprocess.run([sys.executable, "-m", "gcs.cli", "run", str(scn), "--json", "--port-offset", "230",
+    p = subprocess.run([sys.executable, "-m", "gcs.cli", "run", str(scn), "--json", "--port-offset", "235",
                         "-o", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
     out = json.loads(p.stdout)
     assert {"scenario", "passed", "metrics", "figures"} <= set(out)
