@@ -61,8 +61,12 @@ def realtime_row(n: int, hover_s: float, offset: int) -> dict:
             if not s.connect(timeout=15.0):
                 raise SystemExit(f"vehicle {s.sysid} did not answer")
         for s in sessions:
-            if s.conn.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != M.MAV_RESULT_ACCEPTED:
-                raise SystemExit(f"vehicle {s.sysid} refused to arm")
+            deadline = time.monotonic() + 15.0     # the estimate must settle before arming
+            while s.conn.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != M.MAV_RESULT_ACCEPTED:
+                s.drain()
+                if time.monotonic() > deadline:
+                    raise SystemExit(f"vehicle {s.sysid} refused to arm: {s.view.texts[-3:]}")
+                time.sleep(0.5)
             nan = float("nan")      # default takeoff altitude (MIS_TAKEOFF_ALT)
             if s.conn.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan) != M.MAV_RESULT_ACCEPTED:
                 raise SystemExit(f"vehicle {s.sysid} refused to take off")

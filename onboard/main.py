@@ -12,6 +12,7 @@ is silent), never control.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import math
 import selectors
@@ -213,6 +214,10 @@ class OnboardProcess:
         self._stop = True
 
     def run(self) -> int:
+        # everything built so far (modules, gain tables) lives for the whole flight: keep it
+        # out of the cyclic collector, whose full passes over it would stall a 5 ms frame
+        gc.collect()
+        gc.freeze()
         sel = selectors.DefaultSelector()
         sel.register(self.daq.fileno(), selectors.EVENT_READ, None)
         for link in self.endpoint.links:

@@ -34,6 +34,7 @@ HEARTBEAT whose system_status is MAV_STATE_POWEROFF.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import selectors
@@ -142,6 +143,8 @@ class SitlHost:
     def run(self) -> HostStats:
         t0 = time.monotonic()
         self._t_loop = None
+        gc.collect()
+        gc.freeze()   # long-lived set-up objects out of the collector's full passes (5 ms frames)
         try:
             self._startup()
             if self.lockstep:
