@@ -573,6 +573,7 @@ class ParamSet(_ParamTx):
         self._refusal: Optional[ParamError] = None
         self._refused_at: Optional[float] = None
         self._error_seen = False
+        self._mismatched_sends: list[int] = []  # which sends were answered with another value
 
     def _request(self) -> None:
         c = self.conn
@@ -600,6 +601,7 @@ class ParamSet(_ParamTx):
             elif self._error_seen:
                 self.fail(self._refusal)  # the trailing PARAM_VALUE of a refused set
             else:
+                self._mismatched_sends.append(self._sends)
                 self._refuse(ParamError(f"set {self.name} = {self.value!r} refused: the vehicle kept "
                                         f"{got!r} ({type_name(ptype)}){self.vehicle_said()}"), False)
             return True
@@ -607,8 +609,14 @@ class ParamSet(_ParamTx):
 
     def on_poll(self, now: float) -> None:
         if self._refusal is not None:
-            if now - self._refused_at >= self.grace:
+            if now - self._refused_at < self.grace:
+                return
+            if self._error_seen or len(frozenset(self._mismatched_sends)) >= 2 or self._sends > self.retries:
                 self.fail(self._refusal)
+            else:  # one mismatch may be stale: ask again before calling it a refusal
+                self._refused_at = None
+                self._refusal = None
+                self._resend(now)
             return
         super().on_poll(now)
 

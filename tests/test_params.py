@@ -317,6 +317,25 @@ def test_set_retries_a_lost_param_set(vehicle, conn, store):
     assert lost and store["MIS_TAKEOFF_ALT"] == 3.0
 
 
+def test_a_stale_value_while_the_set_was_lost_is_not_a_refusal(vehicle, conn, store):
+    """Lossy, reordering link: the PARAM_SET is lost and an old PARAM_VALUE (here: the answer to
+    a read) arrives instead; the set is asked again and succeeds."""
+    link = conn.link
+    real = link.send
+    lost = []
+
+    def lossy(msg, peer=None):
+        if msg.get_type() == "PARAM_SET" and not lost:
+            lost.append(msg)
+            real(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1), peer)
+            return
+        real(msg, peer)
+
+    link.send = lossy
+    assert params.set(conn, "MIS_TAKEOFF_ALT", 3.0, REAL32) == 3.0
+    assert lost and store["MIS_TAKEOFF_ALT"] == 3.0
+
+
 def test_hostile_messages_change_nothing(vehicle, conn, store, changes, caplog):
     caplog.set_level(logging.DEBUG, logger="protocol.params")
     before = store.values()
