@@ -29,6 +29,7 @@ from gcs.session import VehicleSession
 from gcs.supervisor import FormationSupervisor
 from gcs.swarmfly import send_target
 from protocol import mission as mission_protocol, params
+from protocol.client import CommandTimeout
 from protocol.modes import FlightMode
 from protocol.ports import PortPlan
 
@@ -188,11 +189,7 @@ class LiveSupervisor:
         recovering: Optional[dict] = None
         try:
             for s in sessions:
-                s.drain()
-                if not s.view.armed or s.view.on_ground:
-                    params.set(s.conn, "MIS_TAKEOFF_ALT", self.altitude_m)
-                    s.conn.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-                    s.conn.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+                self._take_off(s, log)
             log(f"formation {f.name}: {len(sessions)} vehicles taking off / airborne; supervising at "
                 f"{self.rate_hz:g} Hz (Ctrl-C or 'gcs formation stop' to end)")
             period = 1.0 / self.rate_hz
@@ -244,9 +241,13 @@ class LiveSupervisor:
                     and all(s.sysid in targets and s.sysid not in sup.stale for s in followers)
                 if not engaged and ready:
                     # setpoints are flowing to every follower: Offboard will be accepted
-                    results = [s.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                                   *FlightMode.OFFBOARD.value) for s in followers]
-                    if all(r == M.MAV_RESULT_ACCEPTED for r in results):
+                    try:
+                        results = [s.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                       *FlightMode.OFFBOARD.value) for s in followers]
+                    except CommandTimeout as exc:   # a lossy link: asked again next tick
+                        log(f"Offboard not confirmed yet ({exc})")
+                        results = []
+                    if results and all(r == M.MAV_RESULT_ACCEPTED for r in results):
                         engaged = True
                         log("followers in Offboard: formation engaged")
                 if recovering is not None and len(fresh) == len(sup.order):
@@ -275,6 +276,25 @@ class LiveSupervisor:
         stats["formation"] = {"members": [(m.id, m.role) for m in sup.formation.members],
                               "edges": [(e.follower, e.neighbour) for e in sup.formation.edges]}
         return stats
+
+    def _take_off(self, s: VehicleSession, log, attempts: int = 3) -> None:
+        """Takeoff altitude, arm, take off -- each step retried on its own and the whole
+        sequence ``attempts`` times, so a lossy link delays a vehicle instead of ending the
+        supervision; RuntimeError naming the vehicle when it never goes through."""
+        for attempt in range(1, attempts + 1):
+            s.drain()
+            if s.view.armed and not s.view.on_ground:
+                return
+            try:
+                params.set(s.conn, "MIS_TAKEOFF_ALT", self.altitude_m)
+                s.conn.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                s.conn.command_long(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+                return
+            except (params.ParamError, CommandTimeout) as exc:
+                if attempt == attempts:
+                    raise RuntimeError(f"vehicle {s.sysid} could not be sent up after {attempts} "
+                                       f"attempts: {exc}") from exc
+                log(f"vehicle {s.sysid}: takeoff attempt {attempt} failed ({exc}); again")
 
     def _download(self, leader: VehicleSession, log) -> list:
         try:
@@ -319,8 +339,11 @@ class LiveSupervisor:
             elif not mission:
                 action = "holds (no copy of the leader's mission)"
             if not action.startswith("continues"):
-                new.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                      *FlightMode.AUTO_LOITER.value)
+                try:
+                    new.conn.command_long(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                          *FlightMode.AUTO_LOITER.value)
+                except CommandTimeout as exc:
+                    log(f"new leader {new.sysid}: Hold not confirmed ({exc})")
             event["new_leader_action"] = action
             log(f"vehicle {new.sysid} is the new leader and {action}")
         return event

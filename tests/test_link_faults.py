@@ -154,7 +154,14 @@ def test_a_formation_holds_through_lossy_bursty_ground_links_in_real_time(tmp_pa
     relays = [FaultRelay((LOOP, faulty.gcs_local(i)), (LOOP, real.gcs_local(i)), model, seed=i) for i in range(5)]
     stop, lines, out = [], [], {}
     sup = LiveSupervisor(f, faulty, altitude_m=1.5, rate_hz=20.0)
-    th = threading.Thread(target=lambda: out.update(sup.run(stop, log=lines.append)), daemon=True)
+
+    def supervise():
+        try:
+            out.update(sup.run(stop, log=lines.append))
+        except Exception as exc:  # noqa: BLE001 - reported by the assertions below
+            out["crashed"] = repr(exc)
+
+    th = threading.Thread(target=supervise, daemon=True)
     errors = []
     try:
         swarm.start()
@@ -165,6 +172,7 @@ def test_a_formation_holds_through_lossy_bursty_ground_links_in_real_time(tmp_pa
         th.start()
         deadline = time.monotonic() + 60
         while not any("engaged" in x for x in lines):
+            assert "crashed" not in out, out["crashed"]
             assert time.monotonic() < deadline, f"not engaged: {lines}"
             time.sleep(0.2)
         time.sleep(8.0)                                   # settle into the shape
@@ -191,5 +199,6 @@ def test_a_formation_holds_through_lossy_bursty_ground_links_in_real_time(tmp_pa
           f"edge error max {max(errors):.3f} m, median {np.median(errors):.3f} m over {len(errors)} samples")
     assert dropped > 100 and sum(r.stats.bursts for r in relays) > 5
     assert len(errors) > 100
+    assert "crashed" not in out, out["crashed"]
     assert out.get("events") == [], out.get("events")    # nobody declared lost
     assert max(errors) < 0.5, f"edge error up to {max(errors):.3f} m"
