@@ -86,7 +86,7 @@ class FlightLogWriter:
         self.records += 1
         if len(self._buf) >= self._limit:
             self.flush()
-        elif self.records % 64 == 0 and time.monotonic() - self._last_flush >= self._interval:
+        elif time.monotonic() - self._last_flush >= self._interval:   # ~50 ns: every record
             self.flush()
 
     def flush(self) -> None:

@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import pytest
 from pymavlink.dialects.v20 import common as M
@@ -28,6 +29,7 @@ from pymavlink.dialects.v20 import common as M
 from gcs import lockstep
 from gcs.launcher import Swarm, SwarmSpec, is_running, state_path
 from gcs.session import VehicleSession
+from protocol import flightlog
 from protocol.ports import PortPlan
 
 pytestmark = pytest.mark.timeout(120)
@@ -208,3 +210,31 @@ def test_stop_never_signals_a_reused_pid():
     finally:
         other.kill()
         other.wait()
+
+
+def test_kill_9_loses_at_most_the_last_second_of_the_logs(tmp_path):
+    """The onboard's flight log and the sitl's truth log are flushed every second of wall
+    time: after SIGKILL each still reads, up to at most ~1 s before the kill."""
+    sw = Swarm(SwarmSpec(lockstep=False, port_offset=935, log_dir=str(tmp_path)))
+    sw.start()
+    s = VehicleSession(0, sw.ports)
+    try:
+        assert s.connect(timeout=15)
+        time.sleep(3.5)
+        s.drain()
+        t_kill = s.view.t_boot_s            # the vehicle's sensor time, just before the kill
+        assert t_kill > 2.0
+        sw.onboard[0].kill()
+        sw.sitl.kill()
+        sw.onboard[0].wait()
+        sw.sitl.wait()
+    finally:
+        s.close()
+        sw.stop()
+    for name in ("vehicle1.qlog", "truth.qlog"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # a record cut by the kill: warned, not fatal
+            _, data = flightlog.read(str(tmp_path / name))
+        assert len(data) > 0, name
+        t_last = float(data["t"][-1])
+        assert t_last >= t_kill - 1.25, f"{name}: last record t={t_last:.2f} s, killed at {t_kill:.2f} s"
