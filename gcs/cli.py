@@ -39,7 +39,7 @@ from gcs import missions
 from gcs.launcher import Swarm, SwarmSpec, stop_recorded, state_path
 from gcs.session import VehicleSession
 from protocol import mission as mp
-from protocol import params as pp
+from protocol import params as pp, rtsched
 from protocol.client import CommandTimeout, result_name
 from protocol.modes import MODE_BY_NAME, FlightMode
 from protocol.ports import PortPlan
@@ -228,6 +228,7 @@ def cmd_swarm_launch(args) -> int:
     spec = _spec_from(args, args.vehicles)
     spec.lockstep = args.lockstep
     spec.speed = args.speed
+    spec.rt_priority = args.rt_priority
     spec.quiet = not args.verbose
     spec.vehicle_type = args.type
     if args.vehicles < 1:
@@ -477,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--lockstep", action="store_true", default=False)
     mode.add_argument("--realtime", dest="lockstep", action="store_false")
     p.add_argument("--speed", type=float, default=1.0, help="real-time speed factor")
+    p.add_argument("--rt-priority", type=rtsched.priority_arg, default=rtsched.DEFAULT_PRIORITY, metavar="P",
+                   help=f"real time: sitl and onboard loops under SCHED_FIFO at priority P where "
+                        f"permitted (default {rtsched.DEFAULT_PRIORITY}; 0: normal scheduling)")
     p.add_argument("--log-dir", help="write flight logs here")
     p.add_argument("--type", choices=("quad", "fixedwing"), default="quad")
     p.add_argument("--formation", help="formation TOML: vehicles spawn in its shape")

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Optional
 
+from protocol import rtsched
 from protocol.ports import PortPlan
 
 log = logging.getLogger("gcs.launcher")
@@ -70,6 +71,7 @@ class SwarmSpec:
     bus_hz: float = 50.0                   # state publication rate on the bus, Hz of sensor time
     roles: Optional[list[str]] = None      # formation role of each vehicle (published with the state)
     signing_keys_dir: Optional[str] = None  # MAVLink signing: onboard --signing-keys DIR (gcs/keys.py)
+    rt_priority: int = rtsched.DEFAULT_PRIORITY  # SCHED_FIFO for sitl and onboard in real time (0: off)
 
 
 class Swarm:
@@ -93,7 +95,7 @@ class Swarm:
         cmd.append("--lockstep" if s.lockstep else "--realtime")
         cmd += ["--type", s.vehicle_type]
         if not s.lockstep:
-            cmd += ["--speed", str(s.speed)]
+            cmd += ["--speed", str(s.speed)] + self._rt_args()
         cmd.append("--wait-clock" if s.wait_clock else "--clock")
         if s.world:
             cmd += ["--config", s.world]
@@ -128,7 +130,12 @@ class Swarm:
             cmd += ["--role", s.roles[i]]
         if s.signing_keys_dir:
             cmd += ["--signing-keys", s.signing_keys_dir]   # the directory, never the secret
-        return cmd
+        return cmd + self._rt_args()
+
+    def _rt_args(self) -> list[str]:
+        """Real-time scheduling only where deadlines are wall-clock ones (protocol/rtsched.py)."""
+        s = self.spec
+        return ["--rt-priority", str(s.rt_priority)] if s.rt_priority and not s.lockstep else []
 
     def _spawn(self, cmd: list[str], name: str) -> subprocess.Popen:
         if self.spec.log_dir:

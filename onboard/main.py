@@ -40,6 +40,7 @@ from protocol.links import LinkURLError, open_link
 from protocol.signing import LinkSigning, Signer, fingerprint, key_path, load_key_file
 from protocol.mission import MISSION, MissionServer
 from protocol.params import ParamServer
+from protocol import rtsched
 from protocol.ports import PortPlan
 from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 from pymavlink.dialects.v20 import common as mavlink
@@ -73,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--bus-swarm", default="default", help="swarm name on the bus")
     ap.add_argument("--bus-hz", type=float, default=50.0, help="state publication rate, Hz (default 50)")
     ap.add_argument("--role", default="none", help="formation role published with the state")
+    rtsched.add_argument(ap)
     ap.add_argument("--home", default="43.4723,-80.5449,330.0", help="home LAT,LON,ALT_AMSL")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="set a parameter at start (repeatable)")
@@ -374,6 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, proc.stop)
     log.info("controller %s, attitude filter %s, DAQ %s", args.controller, args.attitude_filter,
              args.daq or PortPlan(offset=args.port_offset).daq_url_onboard(args.sysid - 1))
+    if args.rt_priority:
+        rtsched.request_fifo(args.rt_priority)   # after set-up: gain tables are not real-time work
     return proc.run()
 
 

@@ -573,7 +573,7 @@ class ParamSet(_ParamTx):
         self._refusal: Optional[ParamError] = None
         self._refused_at: Optional[float] = None
         self._error_seen = False
-        self._mismatched_sends: list[int] = []  # which sends were answered with another value
+        self._mismatched_sends: frozenset[int] = frozenset()  # sends answered with another value
 
     def _request(self) -> None:
         c = self.conn
@@ -601,7 +601,7 @@ class ParamSet(_ParamTx):
             elif self._error_seen:
                 self.fail(self._refusal)  # the trailing PARAM_VALUE of a refused set
             else:
-                self._mismatched_sends.append(self._sends)
+                self._mismatched_sends |= {self._sends}
                 self._refuse(ParamError(f"set {self.name} = {self.value!r} refused: the vehicle kept "
                                         f"{got!r} ({type_name(ptype)}){self.vehicle_said()}"), False)
             return True
@@ -611,7 +611,7 @@ class ParamSet(_ParamTx):
         if self._refusal is not None:
             if now - self._refused_at < self.grace:
                 return
-            if self._error_seen or len(frozenset(self._mismatched_sends)) >= 2 or self._sends > self.retries:
+            if self._error_seen or len(self._mismatched_sends) >= 2 or self._sends > self.retries:
                 self.fail(self._refusal)
             else:  # one mismatch may be stale: ask again before calling it a refusal
                 self._refused_at = None

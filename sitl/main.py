@@ -18,6 +18,7 @@ import sys
 from protocol.daq import DAQ_FAST_CODEC
 from protocol.flightlog import FlightLogWriter
 from protocol.links import LinkURLError, open_link
+from protocol import rtsched
 from protocol.ports import PortPlan
 from protocol.telemetry_codec import TELEMETRY_FAST_CODEC
 from sitl.battery import Battery
@@ -57,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--truth-log", help="write ground truth and PWM per frame to this .qlog")
     ap.add_argument("--stats", metavar="FILE", help="write the run's statistics (frames, late frames, "
                     "missed answers, wall times) to this JSON file at exit")
+    rtsched.add_argument(ap)
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 
@@ -123,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
              "lockstep" if args.lockstep else f"real time x{args.speed:g}", args.seed,
              ", ".join(args.daq[i] if i < len(args.daq) else ports.daq_url_sitl(i)
                        for i in range(args.vehicles)))
+    if args.rt_priority:
+        rtsched.request_fifo(args.rt_priority)
     try:
         st = host.run()
     except LockstepTimeout as exc:

@@ -301,18 +301,25 @@ def test_list_recovers_dropped_values(vehicle, conn, store):
     assert sorted(dropped) == [1, 7]  # re-read by index
 
 
-def test_set_retries_a_lost_param_set(vehicle, conn, store):
-    link = conn.link
-    real = link.send
+def lose_first_param_set(conn, instead=None) -> list:
+    """The connection's first PARAM_SET is lost (``instead`` is sent in its place, if given)."""
+    real = conn.link.send
     lost = []
 
     def lossy(msg, peer=None):
         if msg.get_type() == "PARAM_SET" and not lost:
             lost.append(msg)
+            if instead is not None:
+                real(instead, peer)
             return
         real(msg, peer)
 
-    link.send = lossy
+    conn.link.send = lossy
+    return lost
+
+
+def test_set_retries_a_lost_param_set(vehicle, conn, store):
+    lost = lose_first_param_set(conn)
     assert params.set(conn, "MIS_TAKEOFF_ALT", 3.0, REAL32, timeout=0.05) == 3.0
     assert lost and store["MIS_TAKEOFF_ALT"] == 3.0
 
@@ -320,18 +327,7 @@ def test_set_retries_a_lost_param_set(vehicle, conn, store):
 def test_a_stale_value_while_the_set_was_lost_is_not_a_refusal(vehicle, conn, store):
     """Lossy, reordering link: the PARAM_SET is lost and an old PARAM_VALUE (here: the answer to
     a read) arrives instead; the set is asked again and succeeds."""
-    link = conn.link
-    real = link.send
-    lost = []
-
-    def lossy(msg, peer=None):
-        if msg.get_type() == "PARAM_SET" and not lost:
-            lost.append(msg)
-            real(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1), peer)
-            return
-        real(msg, peer)
-
-    link.send = lossy
+    lost = lose_first_param_set(conn, instead=M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
     assert params.set(conn, "MIS_TAKEOFF_ALT", 3.0, REAL32) == 3.0
     assert lost and store["MIS_TAKEOFF_ALT"] == 3.0
 
