@@ -229,6 +229,10 @@ def fly_formation(items: list[MissionItem], home: Home, formation: Formation, sp
     carries the per-tick series under ``series`` (times from the formation's start)."""
     spec.vehicles = len(formation.members)
     spec.tick_hz = tick_hz
+    if round(1e6 / tick_hz) % 5000 == 0:
+        # the supervisor reads one state per vehicle and tick: publish no more than that
+        # (a bus sample costs the onboard ~0.2 ms); same samples, so the same flight
+        spec.bus_hz = tick_hz
     spec.home = tuple(home)
     if spec.log_dir is None:
         spec.log_dir = tempfile.mkdtemp(prefix="qball-swarm-")
