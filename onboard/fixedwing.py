@@ -17,6 +17,13 @@ The aircraft is always airborne (the Piccolo model has no take-off or landing):
 * Offboard: the streamed position setpoint is the target (the formation supervisor of
   (6.7)-(6.8) drives the followers this way).
 
+Failsafes: the quadrotor's rules and parameters (onboard/failsafe.py), with the actions an
+aircraft that can neither stop nor land can take: *hold* circles where it is; *return*
+and *land* circle over home at the current altitude (the pilot or the next command takes
+it from there); *descend* (no position: motion capture lost) flies a level, constant-rate
+circle at v_min (``LOITER_BLIND_W_RADPS``) with the altitude held, so it stays near where
+the position was lost instead of cruising away. A DAQ gap resets the estimator.
+
 ``FixedWingPipeline`` has the surface of ``VehiclePipeline`` (``on_frame``, ``est``,
 ``record``, ``last``, ``commander``, ``nav``) so the MAVLink endpoint, the recorder and
 the process shell are shared; its Estimate reports heading as psi and turn rate as
@@ -35,6 +42,7 @@ from onboard.control.base import ControlCommand, Estimate, Reference
 from onboard.control.fixedwing_lqt import (FixedWingEstimate, FixedWingLQT, FixedWingLQTGains,
                                            FixedWingReference)
 from onboard.estimation.position import AxisKF, steady_state_gain
+from onboard.failsafe import Failsafe, FailsafeInputs
 from onboard.navigator import (CMD_CHANGE_SPEED, CMD_DELAY, CMD_LOITER_TIME, CMD_RTL, CMD_WAYPOINT,
                                NavParams)
 from onboard.vehicle import FrameRecord
@@ -43,6 +51,9 @@ from protocol.frames import wrap_pi
 from protocol.modes import FlightMode
 
 FIXEDWING_ACCEPTANCE_M = 15.0
+#: the blind loiter's turn rate, rad/s: at v_min = 5 m/s a circle of 25 m radius, within
+#: Table 6.1's +-1.2 rad/s
+LOITER_BLIND_W_RADPS = 0.2
 
 
 class FixedWingEstimator:
@@ -212,6 +223,8 @@ class FixedWingCommander(Commander):
             return ACCEPTED, "already disarmed"
         self.armed = False
         self.nav.task = "idle"
+        if self.failsafe is not None:
+            self.failsafe.disarmed()
         self._note("disarmed; autopilot cruise")
         return ACCEPTED, "disarmed"
 
@@ -224,6 +237,8 @@ class FixedWingCommander(Commander):
     def rtl(self, est: Estimate) -> Result:
         if not self.armed:
             return DENIED, "return refused: not armed"
+        if (r := self._user("return")) is not None:
+            return r
         self.mode = FlightMode.AUTO_RTL
         self.nav.start_rtl(est)
         self._note("returning to launch")
@@ -234,6 +249,8 @@ class FixedWingCommander(Commander):
             return DENIED, "mission start refused: no mission uploaded"
         if not self.armed:
             return DENIED, "mission start refused: not armed"
+        if (r := self._user("mission start")) is not None:
+            return r
         self.mode = FlightMode.AUTO_MISSION
         self.nav.start_mission(est)
         self._note(f"mission started at item {self.nav.current}")
@@ -242,10 +259,36 @@ class FixedWingCommander(Commander):
     def reposition(self, est, target, speed=None, yaw=None, change_mode=True) -> Result:
         if not self.armed:
             return DENIED, "reposition refused: not armed"
+        if (r := self._user("reposition")) is not None:
+            return r
         self.nav.target = target
         self.nav.task = "hold"
         self.mode = FlightMode.AUTO_LOITER
         return ACCEPTED, "repositioning"
+
+    def apply_failsafe(self, action, est: Estimate) -> None:
+        """A failsafe action, as an aircraft can carry it out (module docstring); the text
+        says what it does instead of descending or landing."""
+        kind = action.action
+        head = action.text.rsplit(":", 1)[0]
+        text = {"descend": f"{head}: circling level", "land": f"{head}: circling home"}.get(kind, action.text)
+        self._alert(action.severity, text)
+        if (kind == "info" and action.source == "mocap" and self.armed
+                and self.nav.task == "loiter_blind"):
+            self.nav.start_hold_here(est)      # position back: circle where it is now
+            self._note("position regained: holding")
+            return
+        if not self.armed or kind in ("info", "warn", "reset"):
+            return
+        if kind == "descend":
+            self.mode = FlightMode.AUTO_LOITER
+            self.nav.task = "loiter_blind"
+        elif kind == "hold":
+            self.mode = FlightMode.AUTO_LOITER
+            self.nav.start_hold_here(est)
+        else:   # rtl, land
+            self.mode = FlightMode.AUTO_RTL
+            self.nav.start_rtl(est)
 
     def on_frame(self, est: Estimate, nav_events) -> None:
         for kind, _ in nav_events:
@@ -264,11 +307,15 @@ class FixedWingPipeline:
 
     vehicle_type = "fixedwing"
 
-    def __init__(self, gains: Optional[FixedWingLQTGains] = None, params: Optional[NavParams] = None):
+    def __init__(self, gains: Optional[FixedWingLQTGains] = None, params: Optional[NavParams] = None,
+                 failsafe: Optional[Failsafe] = None):
         self.controller = FixedWingLQT(gains)
         self.estimator = FixedWingEstimator()
         self.nav = FixedWingNavigator(params)
         self.commander = FixedWingCommander(self.nav)
+        self.failsafe = failsafe if failsafe is not None else Failsafe()
+        self.commander.failsafe = self.failsafe
+        self.gcs_heartbeat_t: Optional[float] = None
         self.last: Optional[ActuatorFrame] = None
         self.record: Optional[FrameRecord] = None
         self.frames = 0
@@ -278,6 +325,10 @@ class FixedWingPipeline:
     @property
     def est(self) -> Estimate:
         return self.estimator.est
+
+    def gcs_heartbeat(self, t: float) -> None:
+        """A ground station's HEARTBEAT arrived (sensor time of the last frame)."""
+        self.gcs_heartbeat_t = t
 
     def terms(self) -> list[str]:
         """The controller's term names (for the flight recorder)."""
@@ -290,11 +341,22 @@ class FixedWingPipeline:
                 return self.last
             if frame.time_usec < self.last.time_usec:
                 return None
+        c = self.commander
+        actions = self.failsafe.update(frame.t, FailsafeInputs(
+            armed=c.armed, airborne=c.motors_active, p=self.estimator.est.p, home=self.nav.home,
+            mocap_valid=frame.mocap_valid, gcs_heartbeat_t=self.gcs_heartbeat_t,
+            frame_dt=None if self.last is None else (frame.time_usec - self.last.time_usec) * 1e-6))
+        if actions and actions[0].action == "reset":
+            self.estimator.reset()
         est = self.estimator.update(frame)
         self.commander.sensors_ok = frame.mocap_valid
         events = self.nav.events
         self.nav.events = []
         self.commander.on_frame(est, self._pending + events)
+        for a in actions:
+            self.commander.apply_failsafe(a, est)
+            if a.action != "info":
+                events.append(("failsafe", a.code))
         if self._cruise_alt is None:
             self._cruise_alt = est.p[2]
         target = self.nav.target_for(est) if self.commander.motors_active else None
@@ -302,7 +364,11 @@ class FixedWingPipeline:
         events = events + self._pending
         self.nav.events = []
         g = self.controller.g
-        if target is None:   # autopilot cruise: slowest speed, straight, altitude held
+        if self.commander.motors_active and self.nav.task == "loiter_blind":   # no position: circle
+            cmd = ControlCommand(u=(g.v_min_mps, LOITER_BLIND_W_RADPS, self._cruise_alt, 0.0),
+                                 euler_d=(0.0, 0.0, est.euler[2]))
+            ref = Reference(p=est.p, psi=est.euler[2])
+        elif target is None:   # autopilot cruise: slowest speed, straight, altitude held
             cmd = ControlCommand(u=(g.v_min_mps, 0.0, self._cruise_alt, 0.0), euler_d=(0.0, 0.0, est.euler[2]))
             ref = Reference(p=est.p, psi=est.euler[2])
         else:
@@ -316,6 +382,6 @@ class FixedWingPipeline:
         out = ActuatorFrame(frame.time_usec, cmd.u, self.commander.armed)
         self.last = out
         self.record = FrameRecord(frame, est, ref, cmd, cmd.u, bool(cmd.terms.get("sat_v") or cmd.terms.get("sat_w")),
-                                  events)
+                                  events, self.failsafe.code if self.commander.armed else 0)
         self.frames += 1
         return out

@@ -172,7 +172,7 @@ class OnboardProcess:
     def _build_pipeline(self):
         vp = self.vparams
         if self.args.type == "fixedwing":
-            return FixedWingPipeline(params=vp.nav_params())
+            return FixedWingPipeline(params=vp.nav_params(), failsafe=Failsafe(vp.failsafe))
         nav = Navigator(vp.nav_params())
         ctrl = registry.create(vp.controller, params=QballParams(), gains=vp.controller_gains())
         est = StateEstimator(EstimatorParams(attitude_filter=vp.attitude_filter))
