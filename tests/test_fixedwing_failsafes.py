@@ -1,13 +1,19 @@
 """Fixed-wing failsafes (onboard/fixedwing.py): the quadrotor's rules with an aircraft's
 actions -- circle where it is, circle over home instead of landing, a level blind circle
-without a position. Closed loop in-process: the chapter-6 plant, the onboard pipeline."""
+without a position. Closed loop in-process (the chapter-6 plant, the onboard pipeline), and
+once through the real processes. Port offset 1160 is this file's."""
 
 import math
 
 from pymavlink.dialects.v20 import common as M
 
+from gcs import lockstep
+from gcs.launcher import SwarmSpec
+from gcs.missions import parse_waypoints
 from onboard.failsafe import DLL_HOLD_LAND, Failsafe, FailsafeParams
 from onboard.fixedwing import LOITER_BLIND_W_RADPS, FixedWingPipeline
+from protocol import flightlog
+from protocol import mission as mp
 from protocol.daq import SensorFrame
 from protocol.modes import FlightMode
 from sitl.fixedwing import FixedWingParams, FixedWingPlant
@@ -106,3 +112,54 @@ def test_geofence_returns_home():
     assert max(math.hypot(p[0], p[1]) for _, p, _ in fl.track) < 150.0 + 60.0
     fl.fly(60.0)
     assert fl.horizontal_from((0.0, 0.0), 30.0) < 80.0
+
+
+class SilentGroundStation:
+    """Lockstep script: upload a waypoint far out, arm, start the mission, heartbeat until
+    ``silent_at``, then listen only."""
+
+    def __init__(self, silent_at: float, end_at: float):
+        self.silent_at, self.end_at = silent_at, end_at
+        self.plan = parse_waypoints("300 0 100\n", source="test")
+        self.phase = "connect"
+        self.done = False
+        self.truth: list[tuple[float, tuple]] = []
+        self.modes: list[tuple[float, object]] = []
+        self._hb = -1.0
+
+    def on_tick(self, tick, sessions):
+        s = sessions[0]
+        tr = tick.truth.get(s.sysid)
+        if tr is not None:
+            self.truth.append((tick.t, tr.p))
+        self.modes.append((tick.t, s.view.mode))
+        if tick.t < self.silent_at and tick.t - self._hb >= 1.0:
+            s.conn.heartbeat()
+            self._hb = tick.t
+        if self.phase == "connect" and s.view.heartbeat and s.view.sensors_healthy & M.MAV_SYS_STATUS_PREARM_CHECK:
+            mp.upload(s.conn, self.plan.mission)
+            assert s.conn.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+            assert s.conn.command_long(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_ACCEPTED
+            self.phase = "fly"
+        self.done = tick.t >= self.end_at
+
+
+def test_through_the_processes_a_silent_ground_station_sends_the_aircraft_home(tmp_path):
+    """sitl + onboard --type fixedwing in lockstep, NAV_DLL_ACT 2 (return) set by --param:
+    the ground station goes silent on the way out; the aircraft turns for home and circles it."""
+    world = tmp_path / "world.json"
+    world.write_text('{"vehicle": [{"spawn": [0.0, 0.0, 100.0]}]}')
+    spec = SwarmSpec(port_offset=1160, log_dir=str(tmp_path), world=str(world), vehicle_type="fixedwing",
+                     onboard_params=["NAV_DLL_ACT=2", "COM_DL_LOSS_T=3"], tick_hz=10.0,
+                     home=tuple(parse_waypoints("300 0 100\n").home))
+    script = SilentGroundStation(silent_at=25.0, end_at=150.0)
+    lockstep.run(spec, script, tick_timeout_s=30.0)
+    far = max(p[0] for t, p in script.truth if t <= 25.0)
+    assert far > 80.0, "it never flew out"
+    lost = [t for t, m in script.modes if m == FlightMode.AUTO_RTL]
+    assert lost and 27.0 < lost[0] < 30.0, lost[:3]               # ~1 s heartbeat + 3 s COM_DL_LOSS_T
+    end = [p for t, p in script.truth if t >= 110.0]
+    assert max(math.hypot(p[0], p[1]) for p in end) < 80.0          # circling home
+    assert all(abs(p[2] - ALT) < 3.0 for _, p in script.truth)
+    hdr, d = flightlog.read(str(tmp_path / "vehicle1.qlog"))
+    assert (d["failsafe"] == hdr.meta["failsafes"].index("gcs_link")).any()
