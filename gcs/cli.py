@@ -305,6 +305,19 @@ def _recorded_swarm(offset: int) -> dict:
         return {}
 
 
+def _leader_index(offset: int) -> int:
+    """The vehicle index of the recorded swarm's formation leader (``--leader``)."""
+    from gcs import formation as F
+    path = _recorded_swarm(offset).get("formation")
+    if not path:
+        raise CliError(f"--leader: no formation recorded for a swarm on port offset {offset} "
+                       "(launch it with --formation FILE or --vehicles 4 or more)")
+    try:
+        return F.load(path).leader - 1
+    except F.FormationError as exc:
+        raise CliError(f"--leader: {exc}") from None
+
+
 def cmd_status(args) -> int:
     from gcs import formation as F
     from gcs.swarmops import status
@@ -436,7 +449,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--port-offset", type=int, default=0, help="shift every port (default 0)")
         p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the vehicle")
         if vehicle:
-            p.add_argument("--vehicle", type=int, default=0, help="vehicle index (default 0)")
+            who = p.add_mutually_exclusive_group()
+            who.add_argument("--vehicle", type=int, default=0, help="vehicle index (default 0)")
+            who.add_argument("--leader", action="store_true",
+                             help="the leader of the running swarm's formation")
             keystore.add_signing_args(p)
         return p
 
@@ -663,6 +679,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         print("gcs param set: VALUE required", file=sys.stderr)
         return 2
     try:
+        if getattr(args, "leader", False):
+            args.vehicle = _leader_index(args.port_offset)
         return args.func(args)
     except CliError as exc:
         print(f"gcs: {exc}", file=sys.stderr)

@@ -11,6 +11,7 @@ import pytest
 
 from gcs.launcher import state_path
 from gcs.session import VehicleSession
+from protocol import mission as mp
 from protocol.ports import PortPlan
 
 pytestmark = pytest.mark.timeout(120)
@@ -78,3 +79,29 @@ def test_killed_launcher_takes_its_children_along():
     assert wait_gone(pids) == []
     subprocess.run([sys.executable, "-m", "gcs.cli", "swarm", "stop", "--port-offset", "250"],
                    capture_output=True, timeout=30)
+
+
+def test_mission_upload_to_the_formation_leader():
+    offset = 175
+    p = subprocess.Popen([sys.executable, "-m", "gcs.cli", "swarm", "launch", "--vehicles", "5", "--realtime",
+                          "--formation", "formations/ch5_five.toml", "--port-offset", str(offset)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while not os.path.exists(state_path(offset)):
+            assert time.monotonic() < deadline and p.poll() is None, "launcher did not start"
+            time.sleep(0.05)
+        sessions = [VehicleSession(i, PortPlan(offset=offset)) for i in range(2)]
+        for s in sessions:
+            assert s.connect(timeout=15)
+        r = subprocess.run([sys.executable, "-m", "gcs.cli", "mission", "upload", "gcs/missions/square.plan",
+                            "--leader", "--port-offset", str(offset)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and r.stdout.startswith("vehicle 0: uploaded"), r.stdout + r.stderr
+        leader, follower = (len(mp.download(s.conn)) for s in sessions)
+        assert leader > 0 and follower == 0
+        for s in sessions:
+            s.close()
+    finally:
+        subprocess.run([sys.executable, "-m", "gcs.cli", "swarm", "stop", "--port-offset", str(offset)],
+                       capture_output=True, timeout=30)
+        p.wait(timeout=30)
