@@ -58,6 +58,8 @@ def test_refused_without_privilege_with_a_warning_and_normal_scheduling():
             pytest.skip("cannot drop the privilege here (needs root and setpriv)")
         cmd = ["setpriv", "--bounding-set=-sys_nice", "--inh-caps=-sys_nice", *cmd]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=30, preexec_fn=no_rtprio)
+    if CAN_RT and r.returncode != 0 and not r.stdout:
+        pytest.skip(f"setpriv could not drop the privilege here: {r.stderr.strip()[:200]}")
     assert r.stdout.split() == ["False", "False", "0"], r.stderr
     assert "not granted" in r.stderr
 
