@@ -266,7 +266,7 @@ def cmd_swarm_launch(args) -> int:
               f"{spec.signing_keys_dir} (gcs commands use them; MAVSDK cannot sign)")
     print(f"{'vehicle':>7} {'sysid':>5}  {'MAVSDK/API (udpin)':<20} {'QGC/GCS':<24} {'DAQ':<8}")
     for i in range(args.vehicles):
-        print(f"{i:>7} {i + 1:>5}  udpin://0.0.0.0:{p.api_remote(i):<6}   "
+        print(f"{i:>7} {i + 1:>5}  udpin://127.0.0.1:{p.api_remote(i):<6}   "
               f"udp 14550 / {p.host}:{p.gcs_local(i):<6}  {p.daq(i)}")
     sys.stdout.flush()
     try:
