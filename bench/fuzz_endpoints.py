@@ -489,6 +489,26 @@ class HeartbeatWatch:
             self.max_gap = max(self.max_gap, time.monotonic() - self.last)
 
 
+def _fuzz_and_settle(rep: "Report", frames: int, rate: float, send_one, pump, settle_s: float,
+                     poll_s: float) -> None:
+    """Send ``frames`` at ``rate``, then keep reading the endpoint's answers ``settle_s``."""
+    rep.wall_s = Pacer(rate).run(frames, send_one, pump)
+    end = time.monotonic() + settle_s
+    while time.monotonic() < end:
+        pump()
+        time.sleep(poll_s)
+
+
+def _liveness(rep: "Report", frames: int, gen: "FrameGen", watch: "HeartbeatWatch", limit_s: float,
+              what: str) -> None:
+    """Close ``watch`` and record what was sent and the longest silence of ``what``."""
+    watch.close()
+    rep.frames, rep.kinds = frames, dict(gen.counts)
+    rep.heartbeat_max_gap_s, rep.heartbeats = round(watch.max_gap, 3), watch.n
+    if watch.max_gap > limit_s:
+        rep.problems.append(f"{what} stopped for {watch.max_gap:.2f} s")
+
+
 @dataclass
 class Report:
     endpoint: str
@@ -633,16 +653,8 @@ def fuzz_vehicle(frames: int, seed: int, offset: int, workdir: str, rate: float,
 
         pump()
         hb.beat()
-        rep.wall_s = Pacer(rate).run(frames, send_one, pump)
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end:
-            pump()
-            time.sleep(0.01)
-        hb.close()
-        rep.frames, rep.kinds = frames, dict(gen.counts)
-        rep.heartbeat_max_gap_s, rep.heartbeats = round(hb.max_gap, 3), hb.n
-        if hb.max_gap > HB_GAP_LIMIT_S:
-            rep.problems.append(f"heartbeats stopped for {hb.max_gap:.1f} s")
+        _fuzz_and_settle(rep, frames, rate, send_one, pump, 1.5, 0.01)
+        _liveness(rep, frames, gen, hb, HB_GAP_LIMIT_S, "heartbeats")
         dead = sw.dead()
         if dead:
             rep.crashes += dead
@@ -802,16 +814,8 @@ def fuzz_daq(frames: int, seed: int, offset: int, workdir: str, rate: float) -> 
             daq.sendto(gen.next()[1], peer[0])
 
         n_valid0 = len(sent_valid)
-        rep.wall_s = Pacer(rate).run(frames, send_one, pump)
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end:
-            pump()
-            time.sleep(0.002)
-        hb.close()
-        rep.frames, rep.kinds = frames, dict(gen.counts)
-        rep.heartbeat_max_gap_s, rep.heartbeats = round(hb.max_gap, 3), hb.n
-        if hb.max_gap > HB_GAP_LIMIT_S:
-            rep.problems.append(f"heartbeats stopped for {hb.max_gap:.1f} s")
+        _fuzz_and_settle(rep, frames, rate, send_one, pump, 1.5, 0.002)
+        _liveness(rep, frames, gen, hb, HB_GAP_LIMIT_S, "heartbeats")
         during = sent_valid[n_valid0:-20]
         missed = [t for t in during if t not in answers["answered"]]
         rep.rejections = {"valid frames sent": len(during), "valid frames unanswered": len(missed),
@@ -1062,16 +1066,8 @@ def fuzz_sitl(frames: int, seed: int, offset: int, workdir: str, rate: float) ->
             else:
                 (me if rng.random() < 0.7 else spoof).sendto(gen.next()[1], dst)
 
-        rep.wall_s = Pacer(rate).run(frames, send_one, pump)
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            pump()
-            time.sleep(0.001)
-        frames_in.close()
-        rep.frames, rep.kinds = frames, dict(gen.counts)
-        rep.heartbeat_max_gap_s, rep.heartbeats = round(frames_in.max_gap, 3), frames_in.n
-        if frames_in.max_gap > 0.25:
-            rep.problems.append(f"sensor frames stopped for {frames_in.max_gap:.2f} s")
+        _fuzz_and_settle(rep, frames, rate, send_one, pump, 1.0, 0.001)
+        _liveness(rep, frames, gen, frames_in, 0.25, "sensor frames")
         if truth and p0 is not None:
             moved = max(math.dist(t[:3], p0[:3]) for t in truth)
             speed = max(math.dist(t[3:], (0, 0, 0)) for t in truth)

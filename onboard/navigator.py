@@ -283,15 +283,7 @@ class Navigator:
             self._then_land = False
             self._descend(t, self.hold_p)
         elif not self._then_land:
-            low = est.p[2] < self.home[2] + self.params.land_height_m and abs(est.v[2]) < 0.2
-            if low:
-                if self._landed_since is None:
-                    self._landed_since = t
-                elif t - self._landed_since >= self.params.landed_settle_s and not self.landed:
-                    self.landed = True
-                    self.events.append(("landed", -1))
-            else:
-                self._landed_since = None
+            self._detect_landed(est)
         return self._sample(t)
 
     def _descend_step(self, est: Estimate) -> Reference:

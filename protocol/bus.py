@@ -448,12 +448,22 @@ def _wait_connected(session: zenoh.Session, peers: int, routers: int, timeout: f
         time.sleep(0.005)
 
 
+class _Closes:
+    """``with`` closes it (every bus object has an idempotent ``close``)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 # --- publishing --------------------------------------------------------------------
 
 _CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 
 
-class StatePublisher:
+class StatePublisher(_Closes):
     """Publishes one vehicle's states on ``qball/<swarm>/v1/vehicle/<sysid>/state``.
 
     Obtained from :meth:`SwarmBus.publisher`. ``put`` is thread-safe.
@@ -521,11 +531,6 @@ class StatePublisher:
         except zenoh.ZError:
             pass
 
-    def __enter__(self) -> "StatePublisher":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def _with_seq(st: VehicleState, seq: int) -> VehicleState:
@@ -563,7 +568,7 @@ class SubscriptionStats:
         return sum(self.dropped.values())
 
 
-class StateSubscription:
+class StateSubscription(_Closes):
     """A live subscription to every vehicle state of a swarm (see
     :meth:`SwarmBus.subscribe_states`). ``stats`` is a snapshot of its counters."""
 
@@ -649,11 +654,6 @@ class StateSubscription:
         except zenoh.ZError:
             pass
 
-    def __enter__(self) -> "StateSubscription":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 @dataclass(frozen=True, slots=True)
@@ -666,7 +666,7 @@ class CachedState:
     count: int
 
 
-class StateCache:
+class StateCache(_Closes):
     """Latest state per sysid, for a synchronous loop (see :meth:`SwarmBus.state_cache`).
 
     Keeps, per sysid, the last ``history`` states by ``time_usec`` so that
@@ -845,17 +845,12 @@ class StateCache:
             self._closed = True
             self._cond.notify_all()
 
-    def __enter__(self) -> "StateCache":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # --- the bus -----------------------------------------------------------------------------
 
 
-class SwarmBus:
+class SwarmBus(_Closes):
     """One process's zenoh session on the swarm bus.
 
     ``SwarmBus("alpha", listen=["tcp/127.0.0.1:7460"])`` is a peer others connect to;
@@ -961,17 +956,12 @@ class SwarmBus:
         except zenoh.ZError:  # pragma: no cover
             pass
 
-    def __enter__(self) -> "SwarmBus":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"SwarmBus(swarm={self.swarm!r}, mode={self.mode!r}, closed={self._closed})"
 
 
-class SwarmRouter:
+class SwarmRouter(_Closes):
     """A zenoh router in this process (``mode: "router"``), a stand-in for ``zenohd``
     where it is not installed. It carries any key, not only one swarm's."""
 
@@ -1004,11 +994,6 @@ class SwarmRouter:
             self._closed = True
             self._session.close()
 
-    def __enter__(self) -> "SwarmRouter":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # --- command line: a router and a viewer ---------------------------------------------------
