@@ -165,62 +165,49 @@ def _cols(a, k: Optional[int] = None) -> np.ndarray:
     return a
 
 
-def plot_trajectory_3d(out_path: str, tracks: Mapping[str, Mapping[str, Any]],
-                       title: str = "3D trajectory", unit: str = "m") -> str:
-    """Figs 4.5/5.6/5.7: paths in 3D. ``tracks[label] = {"actual": (N,3), "desired": (M,3)}``
-    (either may be missing); "actual_label"/"desired_label" override the legend."""
+def _plot_paths(out_path: str, tracks: Mapping[str, Mapping[str, Any]], title: str, unit: str,
+                dims: int) -> str:
+    """Paths in 3D (``dims`` 3) or in the plane (2, equal axes): desired dashed, actual solid,
+    start o, end x, one colour per track."""
     with matplotlib.rc_context(STYLE):
         fig = _figure((7.0, 6.0))
-        ax = fig.add_subplot(projection="3d")
+        ax = fig.add_subplot(projection="3d") if dims == 3 else fig.add_subplot()
         colors = STYLE["axes.prop_cycle"].by_key()["color"]
         for i, (label, tr) in enumerate(tracks.items()):
             c = colors[i % len(colors)]
             act, des = tr.get("actual"), tr.get("desired")
             if des is not None and len(des):
-                des = _cols(des, 3)
-                ax.plot(des[:, 0], des[:, 1], des[:, 2], linestyle="--", color=c, alpha=0.65,
-                        linewidth=0.9, label=tr.get("desired_label", f"{label} desired"))
+                des = _cols(des, dims)
+                ax.plot(*des.T[:dims], linestyle="--", color=c, alpha=0.65, linewidth=0.9,
+                        label=tr.get("desired_label", f"{label} desired"))
             if act is not None and len(act):
-                act = _cols(act, 3)
-                ax.plot(act[:, 0], act[:, 1], act[:, 2], linestyle="-", color=c,
-                        label=tr.get("actual_label", f"{label} actual"))
-                ax.scatter([act[0, 0]], [act[0, 1]], [act[0, 2]], marker="o", color=c, s=14)
-                ax.scatter([act[-1, 0]], [act[-1, 1]], [act[-1, 2]], marker="x", color=c, s=18)
+                act = _cols(act, dims)
+                ax.plot(*act.T[:dims], linestyle="-", color=c, label=tr.get("actual_label", f"{label} actual"))
+                ax.scatter(*([x] for x in act[0, :dims]), marker="o", color=c, s=14)
+                ax.scatter(*([x] for x in act[-1, :dims]), marker="x", color=c, s=18)
+        if dims == 3:
+            ax.set_zlabel(rf"$p_z$ [{unit}]")
+        else:
+            ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel(rf"$p_x$ [{unit}]")
         ax.set_ylabel(rf"$p_y$ [{unit}]")
-        ax.set_zlabel(rf"$p_z$ [{unit}]")
         ax.legend(loc="upper left")
         ax.set_title(title + "  (o start, x end)")
         return _save(fig, out_path)
+
+
+def plot_trajectory_3d(out_path: str, tracks: Mapping[str, Mapping[str, Any]],
+                       title: str = "3D trajectory", unit: str = "m") -> str:
+    """Figs 4.5/5.6/5.7: paths in 3D. ``tracks[label] = {"actual": (N,3), "desired": (M,3)}``
+    (either may be missing); "actual_label"/"desired_label" override the legend."""
+    return _plot_paths(out_path, tracks, title, unit, 3)
 
 
 def plot_paths_2d(out_path: str, tracks: Mapping[str, Mapping[str, Any]],
                   title: str = "Lateral paths", unit: str = "m") -> str:
     """Figs 6.2/6.7: planar paths (p_x, p_y), equal axes; ``tracks`` as for
     :func:`plot_trajectory_3d`."""
-    with matplotlib.rc_context(STYLE):
-        fig = _figure((7.0, 6.0))
-        ax = fig.add_subplot()
-        colors = STYLE["axes.prop_cycle"].by_key()["color"]
-        for i, (label, tr) in enumerate(tracks.items()):
-            c = colors[i % len(colors)]
-            act, des = tr.get("actual"), tr.get("desired")
-            if des is not None and len(des):
-                des = _cols(des, 2)
-                ax.plot(des[:, 0], des[:, 1], linestyle="--", color=c, alpha=0.65, linewidth=0.9,
-                        label=tr.get("desired_label", f"{label} desired"))
-            if act is not None and len(act):
-                act = _cols(act, 2)
-                ax.plot(act[:, 0], act[:, 1], linestyle="-", color=c,
-                        label=tr.get("actual_label", f"{label} actual"))
-                ax.scatter([act[0, 0]], [act[0, 1]], marker="o", color=c, s=14)
-                ax.scatter([act[-1, 0]], [act[-1, 1]], marker="x", color=c, s=18)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel(rf"$p_x$ [{unit}]")
-        ax.set_ylabel(rf"$p_y$ [{unit}]")
-        ax.legend(loc="upper left")
-        ax.set_title(title + "  (o start, x end)")
-        return _save(fig, out_path)
+    return _plot_paths(out_path, tracks, title, unit, 2)
 
 
 def plot_position_tracking(out_path: str, t, p, p_d, t_d=None, title: str = "Position tracking",
