@@ -29,9 +29,9 @@ def alive(pid):
         return False
 
 
-def launch(offset, n=2):
+def launch(offset, n=2, *extra):
     p = subprocess.Popen([sys.executable, "-m", "gcs.cli", "swarm", "launch", "--vehicles", str(n),
-                          "--realtime", "--port-offset", str(offset)],
+                          "--realtime", "--port-offset", str(offset), *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     path = state_path(offset)
     deadline = time.monotonic() + 20
@@ -83,20 +83,14 @@ def test_killed_launcher_takes_its_children_along():
 
 def test_mission_upload_to_the_formation_leader():
     offset = 175
-    p = subprocess.Popen([sys.executable, "-m", "gcs.cli", "swarm", "launch", "--vehicles", "5", "--realtime",
-                          "--formation", "formations/ch5_five.toml", "--port-offset", str(offset)],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    p, _ = launch(offset, 5, "--formation", "formations/ch5_five.toml")
     try:
-        deadline = time.monotonic() + 20
-        while not os.path.exists(state_path(offset)):
-            assert time.monotonic() < deadline and p.poll() is None, "launcher did not start"
-            time.sleep(0.05)
-        sessions = [VehicleSession(i, PortPlan(offset=offset)) for i in range(2)]
-        for s in sessions:
-            assert s.connect(timeout=15)
         r = subprocess.run([sys.executable, "-m", "gcs.cli", "mission", "upload", "gcs/missions/square.plan",
                             "--leader", "--port-offset", str(offset)], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and r.stdout.startswith("vehicle 0: uploaded"), r.stdout + r.stderr
+        sessions = [VehicleSession(i, PortPlan(offset=offset)) for i in range(2)]
+        for s in sessions:
+            assert s.connect(timeout=15)
         leader, follower = (len(mp.download(s.conn)) for s in sessions)
         assert leader > 0 and follower == 0
         for s in sessions:
